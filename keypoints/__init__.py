@@ -1,0 +1,1 @@
+"""keypoints package."""
