@@ -1,0 +1,79 @@
+"""Template-fit localisation against synthetic vehicles with known poses."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from calibration.camera import Camera
+from calibration.templates import SHAPES
+from rsu.errors import InputError
+from rsu.localize import _rot, localize
+
+
+@pytest.fixture
+def camera() -> Camera:
+    return Camera.from_pose(1000.0, 8.0, np.radians(18), np.radians(1), cx=640, cy=360)
+
+
+def synth(camera, poses, classes, rng, noise_px=1.0, scale=None):
+    """Project the classes' shapes at poses (x, y, ψ) of the footprint centre."""
+    kps, boxes = [], []
+    for i, ((x, y, psi), cls) in enumerate(zip(poses, classes, strict=True)):
+        shape = SHAPES[cls] if scale is None else SHAPES[cls].scaled(scale[i])
+        kp = shape.keypoints()
+        mid = (kp[4, 1] + kp[6, 1]) / 2
+        rot = _rot(np.array([psi]))[0]
+        origin = np.array([x, y]) - rot @ np.array([0.0, mid])
+        world = np.column_stack([kp[:, :2] @ rot.T + origin, kp[:, 2]])
+        uv = camera.project(world) + rng.normal(0, noise_px, (12, 2))
+        kps.append(uv)
+        boxes.append([uv[:, 0].min(), uv[:, 1].min(), uv[:, 0].max(), uv[:, 1].max()])
+    return np.array(kps), np.array(boxes)
+
+
+def test_recovers_position_and_heading(camera) -> None:
+    rng = np.random.default_rng(0)
+    poses = [(-3.5, 20.0, np.pi / 2), (3.5, 35.0, -np.pi / 2), (0.0, 50.0, 0.3), (6.0, 28.0, 2.0)]
+    classes = ["car", "suv", "bus", "pickup"]
+    kp, boxes = synth(camera, poses, classes, rng)
+    scores = np.ones((4, 12))
+    scores[:, [1, 3, 5]] = 0.0  # far-side keypoints hidden
+    loc = localize(camera, kp, scores, classes, boxes)
+    truth = np.array(poses)
+    err = np.linalg.norm(loc.xy - truth[:, :2], axis=1)
+    assert np.all(err < 0.3), err
+    dpsi = np.angle(np.exp(1j * (loc.heading - truth[:, 2])))
+    assert np.all(np.abs(np.degrees(dpsi)) < 3.0), np.degrees(dpsi)
+    assert np.all(loc.from_keypoints)
+    assert np.all(loc.rmse_px < 3.0)
+    assert np.all((loc.pos_std > 0) & (loc.pos_std < 1.0))
+
+
+def test_heading_prior_and_scale_prior(camera) -> None:
+    rng = np.random.default_rng(1)
+    poses = [(2.0, 30.0, 1.4)]
+    kp, boxes = synth(camera, poses, ["car"], rng, noise_px=0.5, scale=[1.05])
+    loc = localize(camera, kp, np.ones((1, 12)), ["car"], boxes, heading_prior=np.array([1.3]))
+    assert np.linalg.norm(loc.xy[0] - [2.0, 30.0]) < 0.4
+    assert loc.heading[0] == pytest.approx(1.4, abs=0.03)
+    assert loc.scale[0] == pytest.approx(1.05, abs=0.04)
+
+
+def test_box_fallback_when_keypoints_missing(camera) -> None:
+    rng = np.random.default_rng(2)
+    kp, boxes = synth(camera, [(0.0, 25.0, np.pi / 2)], ["car"], rng)
+    scores = np.zeros((1, 12))
+    scores[0, :2] = 1.0
+    loc = localize(camera, kp, scores, ["car"], boxes)
+    assert not loc.from_keypoints[0]
+    assert np.linalg.norm(loc.xy[0] - [0.0, 25.0]) < 2.5  # the fallback is coarse
+    assert loc.pos_std[0] >= 1.0 and np.isnan(loc.rmse_px[0])
+
+
+def test_shapes_checked(camera) -> None:
+    with pytest.raises(InputError, match="scores"):
+        localize(camera, np.zeros((2, 12, 2)), np.zeros((2, 11)), ["car", "car"], np.zeros((2, 4)))
+    empty = localize(camera, np.zeros((0, 12, 2)), np.zeros((0, 12)), [], np.zeros((0, 4)))
+    assert len(empty) == 0
+
