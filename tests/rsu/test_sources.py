@@ -16,7 +16,7 @@ class FakeCapture:
     def __init__(self, script):
         self.script = script
 
-    def isOpened(self):  # noqa: N802
+    def isOpened(self):
         return bool(self.script) and not (isinstance(self.script[0], str))
 
     def read(self):

@@ -1,0 +1,256 @@
+"""Edge storage: a bounded ring buffer of published messages and snapshots, with
+store-and-forward bookkeeping for the back-haul.
+
+The seed keeps six hours of results on the unit. Here every message the unit publishes is
+appended to an SQLite database (WAL mode, one writer) together with its JPEG snapshots;
+rows stored longer than ``retention_s`` ago (by the unit's clock, not the frame ts) or
+beyond ``max_bytes`` are evicted oldest first. The
+back-haul reads :meth:`EdgeStore.pending` (not yet acknowledged, oldest first) and calls
+:meth:`EdgeStore.ack` once the server confirmed a batch, so an unreachable server only
+delays delivery. Evicting a message that was never acknowledged is counted
+(``evicted_unsent``): with the defaults that takes hours of outage.
+
+A full or read-only disk never stops the unit: the store evicts the oldest rows and
+retries once, and if the write still fails it counts the message in ``write_errors`` and
+carries on (the live Zenoh/UDP broadcast does not depend on the store).
+"""
+
+from __future__ import annotations
+
+import logging
+import sqlite3
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+log = logging.getLogger(__name__)
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS messages (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    ts REAL NOT NULL,
+    stored_at REAL NOT NULL,
+    topic TEXT NOT NULL,
+    payload BLOB NOT NULL,
+    acked INTEGER NOT NULL DEFAULT 0
+);
+CREATE INDEX IF NOT EXISTS messages_pending ON messages (acked, id);
+CREATE INDEX IF NOT EXISTS messages_stored ON messages (stored_at);
+CREATE TABLE IF NOT EXISTS snapshots (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    ts REAL NOT NULL,
+    stored_at REAL NOT NULL,
+    jpeg BLOB NOT NULL,
+    acked INTEGER NOT NULL DEFAULT 0
+);
+CREATE INDEX IF NOT EXISTS snapshots_ts ON snapshots (ts);
+CREATE INDEX IF NOT EXISTS snapshots_stored ON snapshots (stored_at);
+CREATE TABLE IF NOT EXISTS kv (key TEXT PRIMARY KEY, value BLOB NOT NULL);
+"""
+
+
+@dataclass(frozen=True)
+class StoredMessage:
+    """A message waiting for the back-haul: row id, frame ts, topic and encoded bytes."""
+
+    id: int
+    ts: float
+    topic: str
+    payload: bytes
+
+
+@dataclass
+class StoreStats:
+    written: int = 0
+    acked: int = 0
+    evicted: int = 0
+    evicted_unsent: int = 0
+    write_errors: int = 0
+
+
+class EdgeStore:
+    """The unit's ring buffer (thread-safe; one SQLite connection behind a lock).
+
+    Args:
+        path: database file (created with its parent folder).
+        retention_s: keep rows at most this long (default six hours, as in the seed).
+        max_bytes: bound on stored payload + snapshot bytes.
+        clock: time source (injectable for tests).
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        retention_s: float = 6 * 3600.0,
+        max_bytes: int = 2 * 1024**3,
+        clock: Callable[[], float] = time.time,
+    ) -> None:
+        if retention_s <= 0 or max_bytes <= 0:
+            raise ValueError("retention_s and max_bytes must be positive")
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.retention_s = retention_s
+        self.max_bytes = max_bytes
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._db = sqlite3.connect(str(self.path), check_same_thread=False, isolation_level=None)
+        self._db.execute("PRAGMA journal_mode=WAL")
+        self._db.execute("PRAGMA synchronous=NORMAL")
+        self._db.executescript(_SCHEMA)
+        self.stats = StoreStats()
+        self._bytes = self._count_bytes()
+
+    def _count_bytes(self) -> int:
+        a = self._db.execute("SELECT COALESCE(SUM(LENGTH(payload)), 0) FROM messages").fetchone()
+        b = self._db.execute("SELECT COALESCE(SUM(LENGTH(jpeg)), 0) FROM snapshots").fetchone()
+        return int(a[0]) + int(b[0])
+
+    # --- writing ------------------------------------------------------------------------
+    def _write(self, sql: str, args: tuple, size: int) -> bool:
+        for attempt in range(2):
+            try:
+                self._db.execute(sql, args)
+                self._bytes += size
+                self.stats.written += 1
+                return True
+            except sqlite3.OperationalError as exc:  # disk full, read-only, locked
+                log.warning("edge store write failed (%s), attempt %d", exc, attempt + 1)
+                if attempt == 0:
+                    self._evict(force_fraction=0.1)
+        self.stats.write_errors += 1
+        return False
+
+    def put(self, topic: str, payload: bytes, ts: float) -> bool:
+        """Append one encoded message; False when the disk refused it (counted)."""
+        with self._lock:
+            ok = self._write(
+                "INSERT INTO messages (ts, stored_at, topic, payload) VALUES (?, ?, ?, ?)",
+                (float(ts), self._clock(), topic, sqlite3.Binary(payload)),
+                len(payload),
+            )
+            self._maybe_evict()
+            return ok
+
+    def put_snapshot(self, jpeg: bytes, ts: float) -> bool:
+        """Store one JPEG snapshot taken at ``ts``."""
+        with self._lock:
+            ok = self._write(
+                "INSERT INTO snapshots (ts, stored_at, jpeg) VALUES (?, ?, ?)",
+                (float(ts), self._clock(), sqlite3.Binary(jpeg)),
+                len(jpeg),
+            )
+            self._maybe_evict()
+            return ok
+
+    def set_value(self, key: str, value: bytes) -> None:
+        """Persist a small value (e.g. the latest calibration) across restarts."""
+        with self._lock:
+            self._db.execute(
+                "INSERT INTO kv (key, value) VALUES (?, ?) "
+                "ON CONFLICT(key) DO UPDATE SET value = excluded.value",
+                (key, sqlite3.Binary(value)),
+            )
+
+    def get_value(self, key: str) -> bytes | None:
+        with self._lock:
+            row = self._db.execute("SELECT value FROM kv WHERE key = ?", (key,)).fetchone()
+        return bytes(row[0]) if row else None
+
+    # --- eviction -----------------------------------------------------------------------
+    def _maybe_evict(self) -> None:
+        if self._bytes > self.max_bytes:
+            self._evict()
+        else:
+            cutoff = self._clock() - self.retention_s
+            row = self._db.execute("SELECT MIN(stored_at) FROM messages").fetchone()
+            if row[0] is not None and row[0] < cutoff:
+                self._evict()
+
+    def _evict(self, force_fraction: float = 0.0) -> None:
+        """Drop rows stored longer than retention, then oldest rows until under ``max_bytes``."""
+        cutoff = self._clock() - self.retention_s
+        try:
+            for table in ("messages", "snapshots"):
+                unsent = self._db.execute(
+                    f"SELECT COUNT(*) FROM {table} WHERE stored_at < ? AND acked = 0", (cutoff,)
+                ).fetchone()[0]
+                cur = self._db.execute(f"DELETE FROM {table} WHERE stored_at < ?", (cutoff,))
+                self.stats.evicted += cur.rowcount
+                if table == "messages":
+                    self.stats.evicted_unsent += unsent
+            target = self.max_bytes * (1.0 - force_fraction) if force_fraction else self.max_bytes
+            self._bytes = self._count_bytes()
+            while self._bytes > target:
+                # Oldest rows first, acknowledged or not: the bound is a promise to the disk.
+                row = self._db.execute(
+                    "SELECT id, LENGTH(payload), acked FROM messages ORDER BY id LIMIT 256"
+                ).fetchall()
+                snap = self._db.execute(
+                    "SELECT id, LENGTH(jpeg) FROM snapshots ORDER BY id LIMIT 16"
+                ).fetchall()
+                if not row and not snap:
+                    break
+                if snap:
+                    self._db.execute(
+                        "DELETE FROM snapshots WHERE id <= ?", (snap[-1][0],)
+                    )
+                    self._bytes -= sum(s[1] for s in snap)
+                    self.stats.evicted += len(snap)
+                if row and self._bytes > target:
+                    self._db.execute("DELETE FROM messages WHERE id <= ?", (row[-1][0],))
+                    self._bytes -= sum(r[1] for r in row)
+                    self.stats.evicted += len(row)
+                    self.stats.evicted_unsent += sum(1 for r in row if not r[2])
+        except sqlite3.OperationalError as exc:
+            log.error("edge store eviction failed: %s", exc)
+
+    # --- back-haul ----------------------------------------------------------------------
+    def pending(self, limit: int = 500) -> list[StoredMessage]:
+        """Oldest unacknowledged messages, at most ``limit``."""
+        with self._lock:
+            rows = self._db.execute(
+                "SELECT id, ts, topic, payload FROM messages WHERE acked = 0 ORDER BY id LIMIT ?",
+                (int(limit),),
+            ).fetchall()
+        return [StoredMessage(int(r[0]), float(r[1]), str(r[2]), bytes(r[3])) for r in rows]
+
+    def pending_count(self) -> int:
+        with self._lock:
+            return int(
+                self._db.execute("SELECT COUNT(*) FROM messages WHERE acked = 0").fetchone()[0]
+            )
+
+    def ack(self, ids: Sequence[int]) -> None:
+        """Mark messages as delivered (the server confirmed them)."""
+        if not ids:
+            return
+        with self._lock:
+            self._db.executemany(
+                "UPDATE messages SET acked = 1 WHERE id = ?", [(int(i),) for i in ids]
+            )
+            self.stats.acked += len(ids)
+
+    def snapshots_between(self, start: float, end: float) -> list[tuple[float, bytes]]:
+        with self._lock:
+            rows = self._db.execute(
+                "SELECT ts, jpeg FROM snapshots WHERE ts >= ? AND ts < ? ORDER BY ts",
+                (start, end),
+            ).fetchall()
+        return [(float(r[0]), bytes(r[1])) for r in rows]
+
+    @property
+    def size_bytes(self) -> int:
+        return self._bytes
+
+    def close(self) -> None:
+        with self._lock:
+            self._db.close()
+
+    def __enter__(self) -> EdgeStore:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
