@@ -1,0 +1,247 @@
+"""The edge service's configuration: one YAML file validated by pydantic.
+
+Every section forbids unknown fields and every field carries a description and bounds, so
+a typo or an out-of-range value fails at start-up with a message naming the field
+(``detector.conf_threshold: Input should be less than or equal to 1``). Only
+:func:`load_config` touches the disk. CLI flags override file values through
+:func:`apply_overrides`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from rsu.errors import ConfigError
+from rsu.messages import RSU_ID_PATTERN
+from rsu.safety.config import SafetyConfig
+
+_STRICT = ConfigDict(extra="forbid")
+
+
+class SourceConfig(BaseModel):
+    model_config = _STRICT
+    uri: str = Field(
+        "sim:intersection",
+        min_length=1,
+        description="Video file, rtsp://..., usb:N or sim:<scenario>.",
+    )
+    sim_seed: int = Field(0, ge=0, description="Seed of a sim: source.")
+    backoff_initial_s: float = Field(0.5, gt=0, le=60, description="First reconnect delay, s.")
+    backoff_max_s: float = Field(30.0, gt=0, le=3600, description="Longest reconnect delay, s.")
+
+
+class PreprocessConfig(BaseModel):
+    model_config = _STRICT
+    clahe: Literal["auto", "on", "off"] = Field(
+        "auto", description="CLAHE on the L channel: auto = when the scene is dark."
+    )
+    dark_luminance: float = Field(
+        60.0, ge=0, le=255, description="Mean luminance below which the scene counts as dark."
+    )
+    stabilize: bool = Field(False, description="Register frames to a reference (pole sway).")
+
+
+class DetectorConfig(BaseModel):
+    model_config = _STRICT
+    spec: str = Field(
+        "motion", min_length=1, description="KIND[:MODEL]: motion, fastestdet[:PATH], yolo:PATH."
+    )
+    conf_threshold: float | None = Field(
+        None, ge=0, le=1, description="Minimum detection confidence (detector default if unset)."
+    )
+    motion_gate: bool = Field(False, description="Run the detector only where there is motion.")
+    roi_polygon: list[tuple[float, float]] | None = Field(
+        None, min_length=3, description="Region of interest in image pixels (x, y)."
+    )
+
+
+class KeypointConfig(BaseModel):
+    model_config = _STRICT
+    enabled: bool = Field(True, description="Run the keypoint network on vehicle boxes.")
+    model: str | None = Field(None, description="ONNX model path (default: the shipped model).")
+    min_box_px: float = Field(
+        16.0, ge=4, le=2000, description="Smaller boxes get no keypoints (too few pixels)."
+    )
+
+
+class FixedCamera(BaseModel):
+    """A surveyed camera that overrides self-calibration."""
+
+    model_config = _STRICT
+    f_px: float = Field(gt=0, le=1e5, description="Focal length, px.")
+    height_m: float = Field(gt=0, le=500, description="Camera height above the road, m.")
+    tilt_deg: float = Field(ge=-5, le=90, description="Optical axis below the horizon, deg.")
+    roll_deg: float = Field(0.0, ge=-45, le=45, description="Roll about the optical axis, deg.")
+    cx: float | None = Field(None, description="Principal point x, px (image centre if unset).")
+    cy: float | None = Field(None, description="Principal point y, px (image centre if unset).")
+    k1: float = Field(0.0, ge=-1e-4, le=1e-4, description="Tsai radial distortion, 1/px^2.")
+
+
+class CalibrationConfig(BaseModel):
+    model_config = _STRICT
+    mode: Literal["self", "fixed"] = Field(
+        "self", description="self: calibrate from passing vehicles; fixed: use `fixed`."
+    )
+    fixed: FixedCamera | None = Field(None, description="The camera when mode is fixed.")
+    template: str | None = Field(None, description="Vehicle template JSON (built-in if unset).")
+    min_keypoints: int = Field(
+        6, ge=4, le=12, description="Visible keypoints an observation needs to feed the solver."
+    )
+    observe_every_s: float = Field(
+        0.5, ge=0, le=60, description="At most one observation per track per this many s."
+    )
+    refine_every_s: float = Field(
+        2.0, gt=0, le=600, description="Background refinement period, s."
+    )
+
+
+class GeoConfig(BaseModel):
+    model_config = _STRICT
+    lat: float | None = Field(None, ge=-90, le=90, description="Camera latitude, deg (WGS84).")
+    lon: float | None = Field(None, ge=-180, le=180, description="Camera longitude, deg.")
+    azimuth_deg: float = Field(
+        0.0, ge=-360, le=360, description="Bearing of the optical axis, deg clockwise from north."
+    )
+    alt_m: float = Field(0.0, ge=-500, le=9000, description="Ground ellipsoidal height, m.")
+
+
+class TrackingConfig(BaseModel):
+    model_config = _STRICT
+    ground_model: Literal["cv", "ca", "baseline"] = Field(
+        "ca", description="Ground filter: constant velocity, constant acceleration, seed-003."
+    )
+    max_age_s: float = Field(1.0, gt=0, le=30, description="Drop a lost track after this, s.")
+
+
+class ZenohConfig(BaseModel):
+    model_config = _STRICT
+    enabled: bool = Field(True, description="Publish on Zenoh.")
+    mode: Literal["peer", "client"] = Field("peer", description="Zenoh session mode.")
+    connect: list[str] = Field(default_factory=list, description="Endpoints to connect to.")
+    listen: list[str] = Field(default_factory=list, description="Endpoints to listen on.")
+    multicast_scouting: bool = Field(False, description="Discover peers by multicast.")
+    config_file: str | None = Field(None, description="A zenoh JSON5 config to start from.")
+
+
+class UdpTarget(BaseModel):
+    model_config = _STRICT
+    host: str = Field(min_length=1, description="Unicast, multicast or broadcast address.")
+    port: int = Field(ge=1, le=65535, description="UDP port.")
+
+
+class UdpConfig(BaseModel):
+    model_config = _STRICT
+    targets: list[UdpTarget] = Field(default_factory=list, description="Where to send.")
+    mtu: int = Field(1400, ge=64, le=65000, description="Largest datagram payload, bytes.")
+    multicast_ttl: int = Field(1, ge=0, le=255, description="Multicast hop limit.")
+
+
+class SecurityConfig(BaseModel):
+    model_config = _STRICT
+    key_file: str | None = Field(None, description="HMAC-SHA256 key file (raw bytes or hex).")
+    key_id: str = Field("k1", pattern=r"^[A-Za-z0-9_.-]{1,32}$", description="Key identifier.")
+
+
+class StorageConfig(BaseModel):
+    model_config = _STRICT
+    path: str = Field("rsu-data/edge.db", description="Edge ring-buffer database.")
+    retention_h: float = Field(6.0, gt=0, le=24 * 90, description="Keep results this long, h.")
+    max_mb: float = Field(2048.0, gt=0, le=1e7, description="Bound on stored data, MB.")
+    snapshot_every_s: float = Field(
+        10.0, ge=0, le=3600, description="JPEG snapshot period, s (0 = none)."
+    )
+
+
+class BackhaulConfig(BaseModel):
+    model_config = _STRICT
+    url: str | None = Field(
+        None, description="Back-office base URL (http://host:port); unset = no back-haul."
+    )
+    token: str | None = Field(None, description="Bearer token for the server's ingest.")
+    batch: int = Field(500, ge=1, le=10000, description="Messages per ingest request.")
+    retry_s: float = Field(2.0, gt=0, le=600, description="Wait after a failed send, s.")
+
+
+class MetricsConfig(BaseModel):
+    model_config = _STRICT
+    port: int | None = Field(
+        None, ge=0, le=65535, description="HTTP port for /metrics and /healthz (unset = off)."
+    )
+    host: str = Field("127.0.0.1", description="Address the metrics server binds.")
+
+
+class RsuConfig(BaseModel):
+    """The whole edge configuration (``rsu run --config FILE.yaml``)."""
+
+    model_config = _STRICT
+    rsu_id: str = Field("rsu-1", pattern=RSU_ID_PATTERN, description="This unit's id.")
+    message_format: Literal["json", "cbor"] = Field("json", description="Wire encoding.")
+    source: SourceConfig = Field(default_factory=SourceConfig)
+    preprocess: PreprocessConfig = Field(default_factory=PreprocessConfig)
+    detector: DetectorConfig = Field(default_factory=DetectorConfig)
+    keypoints: KeypointConfig = Field(default_factory=KeypointConfig)
+    calibration: CalibrationConfig = Field(default_factory=CalibrationConfig)
+    geo: GeoConfig = Field(default_factory=GeoConfig)
+    tracking: TrackingConfig = Field(default_factory=TrackingConfig)
+    safety: SafetyConfig = Field(default_factory=SafetyConfig)
+    zenoh: ZenohConfig = Field(default_factory=ZenohConfig)
+    udp: UdpConfig = Field(default_factory=UdpConfig)
+    security: SecurityConfig = Field(default_factory=SecurityConfig)
+    storage: StorageConfig = Field(default_factory=StorageConfig)
+    backhaul: BackhaulConfig = Field(default_factory=BackhaulConfig)
+    metrics: MetricsConfig = Field(default_factory=MetricsConfig)
+
+
+def _describe(exc: ValidationError) -> str:
+    parts = []
+    for err in exc.errors():
+        loc = ".".join(str(p) for p in err["loc"]) or "(top level)"
+        parts.append(f"{loc}: {err['msg']}")
+    return "; ".join(parts)
+
+
+def validate_config(doc: Any, origin: str = "config") -> RsuConfig:
+    """Validate a parsed document; ConfigError names every bad field."""
+    if doc is None:
+        doc = {}
+    if not isinstance(doc, dict):
+        raise ConfigError(f"{origin}: expected a mapping at the top level")
+    try:
+        cfg = RsuConfig.model_validate(doc)
+    except ValidationError as exc:
+        raise ConfigError(f"{origin}: {_describe(exc)}") from None
+    if cfg.calibration.mode == "fixed" and cfg.calibration.fixed is None:
+        raise ConfigError(f"{origin}: calibration.fixed: required when calibration.mode is fixed")
+    return cfg
+
+
+def load_config(path: str | Path | None) -> RsuConfig:
+    """Read and validate a YAML config file (None → all defaults)."""
+    if path is None:
+        return RsuConfig()
+    p = Path(path)
+    try:
+        doc = yaml.safe_load(p.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"config file not found: {p}") from None
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"config file {p}: invalid YAML: {exc}") from None
+    return validate_config(doc, str(p))
+
+
+def apply_overrides(cfg: RsuConfig, overrides: dict[str, Any]) -> RsuConfig:
+    """A new config with dotted-path overrides (``{"source.uri": "..."}``), re-validated."""
+    doc = cfg.model_dump(mode="python")
+    for dotted, value in overrides.items():
+        if value is None:
+            continue
+        node = doc
+        *parents, leaf = dotted.split(".")
+        for key in parents:
+            node = node.setdefault(key, {})
+        node[leaf] = value
+    return validate_config(doc, "command line")
