@@ -111,11 +111,14 @@ class Detections:
             tid = _as_array(self.tracker_id, np.int64, "tracker_id").reshape(-1)
             if tid.shape != (n,):
                 raise InputError(
-                    f"Detections.tracker_id must have shape ({n},) to match xyxy, "
-                    f"got {tid.shape}"
+                    f"Detections.tracker_id must have shape ({n},) to match xyxy, got {tid.shape}"
                 )
-        for name, arr in (("xyxy", xyxy), ("confidence", conf), ("class_id", cls),
-                          ("tracker_id", tid)):
+        for name, arr in (
+            ("xyxy", xyxy),
+            ("confidence", conf),
+            ("class_id", cls),
+            ("tracker_id", tid),
+        ):
             if arr is not None:
                 arr.flags.writeable = False
             object.__setattr__(self, name, arr)
@@ -136,8 +139,12 @@ class Detections:
     ) -> Detections:
         """Build from class names instead of ids (unknown names raise :class:`InputError`)."""
         ids = np.array([class_id(n) for n in class_names], np.int64)
-        return cls(np.asarray(xyxy, np.float32).reshape(-1, 4), np.asarray(confidence), ids,
-                   None if tracker_id is None else np.asarray(tracker_id))
+        return cls(
+            np.asarray(xyxy, np.float32).reshape(-1, 4),
+            np.asarray(confidence),
+            ids,
+            None if tracker_id is None else np.asarray(tracker_id),
+        )
 
     @staticmethod
     def concatenate(parts: Sequence[Detections]) -> Detections:
@@ -169,9 +176,7 @@ class Detections:
             if index.size == 0 and index.dtype != bool:
                 index = index.astype(np.intp)
             if index.dtype == bool and index.shape != (len(self),):
-                raise InputError(
-                    f"boolean mask must have shape ({len(self)},), got {index.shape}"
-                )
+                raise InputError(f"boolean mask must have shape ({len(self)},), got {index.shape}")
         return Detections(
             self.xyxy[index],
             self.confidence[index],
@@ -238,13 +243,17 @@ class Detections:
             return self
         x1, y1, x2, y2 = (self.xyxy[:, i].astype(np.float64) for i in range(4))
         corners = np.stack(
-            [np.stack([x1, y1], 1), np.stack([x2, y1], 1), np.stack([x1, y2], 1),
-             np.stack([x2, y2], 1)], axis=1
+            [
+                np.stack([x1, y1], 1),
+                np.stack([x2, y1], 1),
+                np.stack([x1, y2], 1),
+                np.stack([x2, y2], 1),
+            ],
+            axis=1,
         )  # (N, 4, 2)
         mapped = corners @ a[:, :2].T + a[:, 2]
         xyxy = np.concatenate([mapped.min(axis=1), mapped.max(axis=1)], axis=1)
-        return Detections(xyxy.astype(np.float32), self.confidence, self.class_id,
-                          self.tracker_id)
+        return Detections(xyxy.astype(np.float32), self.confidence, self.class_id, self.tracker_id)
 
     def clipped(self, width: int, height: int) -> Detections:
         """Boxes clipped to the image ``[0, width] × [0, height]`` px."""

@@ -1,0 +1,257 @@
+"""Ground-plane Kalman filter per track: position, speed, heading, acceleration ± σ.
+
+One :class:`GroundKalman` follows one road user on the ground plane (metres, any
+right-handed x/y frame, e.g. the scene frame or east/north). Two motion models:
+
+* ``"cv"`` — constant velocity, state ``(x, y, vx, vy)``, driven by white-noise
+  acceleration of spectral density ``q`` (m²/s³).
+* ``"ca"`` — constant acceleration, state ``(x, y, vx, vy, ax, ay)``, driven by
+  white-noise jerk of spectral density ``q`` (m²/s⁵).
+
+Both use the exact discretisation of the continuous white-noise model for the actual
+time step, so irregular frame times (dropped frames, a variable-rate stream) are
+handled. Measurements are positions with a standard deviation per update
+(``pos_std_m`` from localisation), or a 2×2 covariance.
+
+Derived quantities come with first-order (Jacobian) standard deviations:
+``speed = |v|``; ``heading = atan2(vy, vx)`` in the ground frame (radians,
+counter-clockwise from +x; the clockwise-from-north message convention is applied by the
+caller); ``accel`` = the longitudinal acceleration ``a·v/|v|`` (the rate of change of
+speed, m/s²). The CV model estimates no acceleration: it reports 0 with σ = inf.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from rsu.errors import ConfigError, InputError
+
+MotionModel = Literal["cv", "ca"]
+
+#: Below this speed (m/s) heading is undefined; its σ is reported as π.
+MIN_HEADING_SPEED = 0.3
+
+
+@dataclass(frozen=True, eq=False)
+class GroundState:
+    """Kinematic estimate of one road user at time ``t``.
+
+    Attributes:
+        t: seconds (the caller's clock, e.g. frame capture time).
+        x, y: position, m. vx, vy: velocity, m/s. ax, ay: acceleration, m/s².
+        pos_std_m: RMS of the x and y position standard deviations, m.
+        speed_mps, speed_std_mps: speed over ground and its σ, m/s.
+        heading_rad, heading_std_rad: ``atan2(vy, vx)`` and its σ, rad (σ = π when
+            slower than :data:`MIN_HEADING_SPEED`).
+        accel_mps2, accel_std_mps2: longitudinal acceleration and its σ, m/s².
+        cov: full state covariance ((4, 4) CV or (6, 6) CA), or None (baseline).
+    """
+
+    t: float
+    x: float
+    y: float
+    vx: float
+    vy: float
+    ax: float
+    ay: float
+    pos_std_m: float
+    speed_mps: float
+    speed_std_mps: float
+    heading_rad: float
+    heading_std_rad: float
+    accel_mps2: float
+    accel_std_mps2: float
+    cov: NDArray[np.float64] | None = None
+
+
+def _transition(model: MotionModel, dt: float, q: float) -> tuple[np.ndarray, np.ndarray]:
+    """State transition F and process noise Q for step ``dt`` s (exact discretisation)."""
+    i2 = np.eye(2)
+    if model == "cv":
+        f1 = np.array([[1.0, dt], [0.0, 1.0]])
+        q1 = q * np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]])
+    else:
+        f1 = np.array([[1.0, dt, dt**2 / 2], [0.0, 1.0, dt], [0.0, 0.0, 1.0]])
+        q1 = q * np.array(
+            [
+                [dt**5 / 20, dt**4 / 8, dt**3 / 6],
+                [dt**4 / 8, dt**3 / 3, dt**2 / 2],
+                [dt**3 / 6, dt**2 / 2, dt],
+            ]
+        )
+    # state order is (x, y, vx, vy[, ax, ay]): kron(per-axis block, I2)
+    return np.kron(f1, i2), np.kron(q1, i2)
+
+
+class GroundKalman:
+    """Kalman filter on the ground plane for one track.
+
+    Args:
+        model: ``"cv"`` or ``"ca"``.
+        q: process noise spectral density: acceleration (CV, m²/s³) or jerk (CA, m²/s⁵).
+            Defaults: CV 2.0 (accelerations of a few m/s² over a second), CA 1.0.
+        pos_std_m: default measurement standard deviation, m.
+        init_speed_std: prior σ of each velocity component at the first fix, m/s.
+        init_accel_std: prior σ of each acceleration component (CA), m/s².
+    """
+
+    def __init__(
+        self,
+        model: MotionModel = "ca",
+        *,
+        q: float | None = None,
+        pos_std_m: float = 0.3,
+        init_speed_std: float = 15.0,
+        init_accel_std: float = 3.0,
+    ) -> None:
+        if model not in ("cv", "ca"):
+            raise ConfigError(f"motion model must be 'cv' or 'ca', got {model!r}")
+        q = (2.0 if model == "cv" else 1.0) if q is None else float(q)
+        if q <= 0:
+            raise ConfigError(f"process noise q must be > 0, got {q}")
+        if pos_std_m <= 0:
+            raise ConfigError(f"pos_std_m must be > 0, got {pos_std_m}")
+        self.model: MotionModel = model
+        self.q = q
+        self.pos_std_m = float(pos_std_m)
+        self.init_speed_std = float(init_speed_std)
+        self.init_accel_std = float(init_accel_std)
+        self.n = 4 if model == "cv" else 6
+        self.x: NDArray[np.float64] | None = None
+        self.P: NDArray[np.float64] | None = None
+        self.t: float | None = None
+        self.n_updates = 0
+        # (F, Q) per time step: frame intervals repeat, and building them dominates the cost
+        self._steps: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+        self._h = np.eye(2, self.n)
+        self._eye = np.eye(self.n)
+
+    @property
+    def initialized(self) -> bool:
+        return self.x is not None
+
+    def _r(self, pos_std: float | ArrayLike | None) -> np.ndarray:
+        if pos_std is None:
+            return np.eye(2) * self.pos_std_m**2
+        r = np.asarray(pos_std, np.float64)
+        if r.ndim == 0:
+            if not r > 0:
+                raise InputError(f"pos_std must be > 0, got {float(r)}")
+            return np.eye(2) * float(r) ** 2
+        if r.shape != (2, 2):
+            raise InputError(f"position covariance must be a scalar σ or (2, 2), got {r.shape}")
+        return r
+
+    def _predicted(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        assert self.x is not None and self.P is not None and self.t is not None
+        dt = t - self.t
+        if dt < 0:
+            raise InputError(f"time went backwards: {t} < {self.t}")
+        if dt == 0:
+            return self.x, self.P
+        step = self._steps.get(dt)
+        if step is None:
+            if len(self._steps) > 32:  # irregular stream: keep the cache small
+                self._steps.clear()
+            step = self._steps[dt] = _transition(self.model, dt, self.q)
+        f, qm = step
+        return f @ self.x, f @ self.P @ f.T + qm
+
+    def predict(self, t: float) -> GroundState:
+        """State extrapolated to time ``t`` without a measurement (a missed frame)."""
+        if self.x is None:
+            raise InputError("GroundKalman.predict before the first update")
+        self.x, self.P = self._predicted(t)
+        self.t = float(t)
+        return self.state()
+
+    def update(
+        self, t: float, xy: ArrayLike, pos_std: float | ArrayLike | None = None
+    ) -> GroundState:
+        """Fuse a position ``xy`` (2,) m measured at ``t`` s with σ ``pos_std`` m."""
+        z = np.asarray(xy, np.float64).reshape(-1)
+        if z.shape != (2,) or not np.all(np.isfinite(z)):
+            raise InputError(f"position must be 2 finite numbers, got {np.asarray(xy)!r}")
+        r = self._r(pos_std)
+        if self.x is None:
+            self.x = np.zeros(self.n)
+            self.x[:2] = z
+            var = [r[0, 0], r[1, 1]] + [self.init_speed_std**2] * 2
+            if self.n == 6:
+                var += [self.init_accel_std**2] * 2
+            self.P = np.diag(var)
+            self.t = float(t)
+            self.n_updates = 1
+            return self.state()
+        x, p = self._predicted(float(t))
+        h = self._h
+        s = p[:2, :2] + r  # H P Hᵀ + R with H selecting (x, y)
+        det = s[0, 0] * s[1, 1] - s[0, 1] * s[1, 0]
+        s_inv = np.array([[s[1, 1], -s[0, 1]], [-s[1, 0], s[0, 0]]]) / det
+        k = p[:, :2] @ s_inv  # P Hᵀ S⁻¹
+        x = x + k @ (z - x[:2])
+        # Joseph form: stays symmetric positive-definite over thousands of updates
+        ikh = self._eye - k @ h
+        p = ikh @ p @ ikh.T + k @ r @ k.T
+        self.x, self.P, self.t = x, p, float(t)
+        self.n_updates += 1
+        return self.state()
+
+    def state(self) -> GroundState:
+        """Current estimate with derived speed, heading and acceleration."""
+        if self.x is None or self.P is None or self.t is None:
+            raise InputError("GroundKalman has no state before the first update")
+        x, p = self.x, self.P
+        vx, vy = x[2], x[3]
+        pv = p[2:4, 2:4]
+        speed = math.hypot(vx, vy)
+        if speed > 1e-9:
+            js = np.array([vx, vy]) / speed
+            speed_std = math.sqrt(max(js @ pv @ js, 0.0))
+        else:
+            speed_std = math.sqrt(max(np.trace(pv) / 2, 0.0))
+        heading = math.atan2(vy, vx)
+        if speed >= MIN_HEADING_SPEED:
+            jh = np.array([-vy, vx]) / speed**2
+            heading_std = min(math.sqrt(max(jh @ pv @ jh, 0.0)), math.pi)
+        else:
+            heading_std = math.pi
+        if self.n == 6:
+            ax, ay = x[4], x[5]
+            if speed > 1e-9:
+                u = np.array([vx, vy]) / speed
+                a = np.array([ax, ay])
+                along = float(a @ u)
+                # d(a·v/|v|)/dv = (a − along·u)/|v|, d/da = u
+                j = np.concatenate([(a - along * u) / speed, u])
+                accel_std = math.sqrt(max(j @ p[2:6, 2:6] @ j, 0.0))
+            else:
+                along = math.hypot(ax, ay)
+                accel_std = math.sqrt(max(np.trace(p[4:6, 4:6]) / 2, 0.0))
+        else:
+            ax = ay = along = 0.0
+            accel_std = math.inf
+        cov = p.copy()
+        cov.flags.writeable = False
+        return GroundState(
+            t=self.t,
+            x=float(x[0]),
+            y=float(x[1]),
+            vx=float(vx),
+            vy=float(vy),
+            ax=float(ax),
+            ay=float(ay),
+            pos_std_m=math.sqrt(max((p[0, 0] + p[1, 1]) / 2, 0.0)),
+            speed_mps=speed,
+            speed_std_mps=speed_std,
+            heading_rad=heading,
+            heading_std_rad=heading_std,
+            accel_mps2=float(along),
+            accel_std_mps2=accel_std,
+            cov=cov,
+        )

@@ -1,0 +1,137 @@
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from rsu.errors import ConfigError, InputError
+from rsu.track import MOTION_FILTERS, create_motion_filter
+from rsu.track.kalman import GroundKalman
+
+FPS = 25.0
+DURATION = 12.0
+NOISE_M = 0.3
+SETTLE_S = 2.0  # errors are measured after the filters' start-up transient
+
+
+def _trajectory():
+    """Constant-acceleration path: v0 = (12, 4) m/s (45.5 km/h), a = (-1.2, 0.8) m/s²;
+    the vehicle slows and turns (heading 18° → 77°) — speed, heading and the
+    longitudinal acceleration all change over the 12 s."""
+    t = np.arange(int(DURATION * FPS)) / FPS
+    v0, a = np.array([12.0, 4.0]), np.array([-1.2, 0.8])
+    pos = v0 * t[:, None] + 0.5 * a * t[:, None] ** 2
+    vel = v0 + a * t[:, None]
+    speed = np.hypot(vel[:, 0], vel[:, 1])
+    heading = np.arctan2(vel[:, 1], vel[:, 0])
+    accel = (vel @ a) / speed
+    return t, pos, speed, heading, accel
+
+
+def _angle_err(a, b):
+    return np.abs((a - b + np.pi) % (2 * np.pi) - np.pi)
+
+
+def _errors(name: str, seeds=range(5)):
+    """Mean absolute speed (m/s), heading (deg) and acceleration (m/s²) errors over the
+    seeds, and the fraction of frames where |speed error| < 2σ (CA/CV only)."""
+    t, pos, speed, heading, accel = _trajectory()
+    k = t >= SETTLE_S
+    rows = []
+    for seed in seeds:
+        z = pos + np.random.default_rng(seed).normal(0, NOISE_M, pos.shape)
+        f = create_motion_filter(name)
+        states = [f.update(ti, zi, NOISE_M) for ti, zi in zip(t, z, strict=True)]
+        sp = np.array([s.speed_mps for s in states])
+        hd = np.array([s.heading_rad for s in states])
+        ac = np.array([s.accel_mps2 for s in states])
+        sd = np.array([s.speed_std_mps for s in states])
+        rows.append(
+            [
+                np.mean(np.abs(sp - speed)[k]),
+                math.degrees(np.mean(_angle_err(hd, heading)[k])),
+                np.mean(np.abs(ac - accel)[k]),
+                np.mean((np.abs(sp - speed) < 2 * sd)[k]),
+            ]
+        )
+    return np.mean(rows, axis=0)
+
+
+@pytest.fixture(scope="module")
+def errors():
+    return {name: _errors(name) for name in MOTION_FILTERS}
+
+
+def test_constant_acceleration_track_within_tolerances(errors):
+    """25 fps, 0.3 m position noise, 5 noise seeds. Tolerances: CA speed MAE < 0.35 m/s
+    (1.26 km/h), heading MAE < 2°, longitudinal acceleration MAE < 0.5 m/s²; CV (which
+    lags an accelerating vehicle) speed < 0.5 m/s, heading < 3.5°. Measured when written:
+    CA 0.23 m/s, 1.3°, 0.28 m/s²; CV 0.32 m/s, 2.3°; seed-003 baseline 0.55 m/s, 3.6°,
+    3.6 m/s²."""
+    ca, cv = errors["kalman-ca"], errors["kalman-cv"]
+    assert ca[0] < 0.35 and ca[1] < 2.0 and ca[2] < 0.5
+    assert cv[0] < 0.5 and cv[1] < 3.5
+
+
+def test_kalman_beats_seed003_baseline(errors):
+    """The CA filter is better than the seed-003 refinement on speed, heading and
+    acceleration on the same noisy track (online comparison, both at the current frame)."""
+    ca, base = errors["kalman-ca"], errors["seed003"]
+    assert ca[0] < 0.7 * base[0]
+    assert ca[1] < 0.7 * base[1]
+    assert ca[2] < 0.5 * base[2]
+    assert errors["kalman-ca"][0] < errors["kalman-cv"][0]
+
+
+def test_reported_speed_uncertainty_is_consistent(errors):
+    """|speed error| < 2σ on 85-100 % of frames (95 % if the σ were exact; first-order
+    propagation and the filter's conservative process noise make it a little wide)."""
+    assert 0.85 <= errors["kalman-ca"][3] <= 1.0
+    assert 0.85 <= errors["kalman-cv"][3] <= 1.0
+
+
+def test_irregular_time_steps_and_predict():
+    """Constant velocity (10, 0) m/s sampled at irregular times without noise: the filter
+    converges to the exact velocity; predict() extrapolates without a measurement."""
+    rng = np.random.default_rng(3)
+    t = np.cumsum(rng.uniform(0.02, 0.12, 200))
+    kf = GroundKalman("cv", pos_std_m=0.05)
+    for ti in t:
+        s = kf.update(ti, [10.0 * ti, 5.0])
+    assert s.speed_mps == pytest.approx(10.0, abs=0.02)
+    assert s.heading_rad == pytest.approx(0.0, abs=1e-3)
+    assert math.isinf(s.accel_std_mps2) and s.accel_mps2 == 0.0
+    p = kf.predict(t[-1] + 1.0)
+    assert p.x == pytest.approx(10.0 * (t[-1] + 1.0), abs=0.05)
+    assert p.pos_std_m > s.pos_std_m  # uncertainty grows without measurements
+    with pytest.raises(InputError, match="backwards"):
+        kf.update(t[0], [0, 0])
+
+
+def test_heading_convention_and_stationary_object():
+    kf = GroundKalman("ca")
+    for k in range(50):
+        s = kf.update(k / 25, [0.0, 2.0 * k / 25])  # moving along +y at 2 m/s
+    assert s.heading_rad == pytest.approx(math.pi / 2, abs=0.02)  # atan2(vy, vx)
+    still = GroundKalman("ca")
+    for k in range(50):
+        s = still.update(k / 25, [3.0, 4.0])
+    assert s.speed_mps < 0.3 and s.heading_std_rad == pytest.approx(math.pi)
+
+
+def test_measurement_covariance_and_errors():
+    kf = GroundKalman("ca")
+    kf.update(0.0, [0, 0], np.diag([0.01, 4.0]))
+    s = kf.state()
+    assert s.cov[0, 0] == pytest.approx(0.01) and s.cov[1, 1] == pytest.approx(4.0)
+    with pytest.raises(InputError, match=r"\(2, 2\)"):
+        kf.update(0.1, [0, 0], np.eye(3))
+    with pytest.raises(InputError, match="2 finite numbers"):
+        kf.update(0.1, [np.nan, 0])
+    with pytest.raises(InputError, match="before the first update"):
+        GroundKalman().predict(1.0)
+    with pytest.raises(ConfigError, match="motion model"):
+        GroundKalman("singer")
+    with pytest.raises(ConfigError, match="valid: kalman-ca, kalman-cv, seed003"):
+        create_motion_filter("particle")
