@@ -1,0 +1,155 @@
+"""Configuration of the safety stage (pydantic v2, ``extra="forbid"``).
+
+Defaults follow the issue: TTC ≤ 3 s warning, ≤ 1.5 s critical; PET ≤ 1.5 s; pedestrian TTC
+≤ 3.0 s (seed 004); SSAM conflict angles 30° / 85°. Zones are given in metres with speed
+limits in km/h (as signed) and directions in degrees counter-clockwise from +x.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from rsu.safety.pedestrian import PEDESTRIAN_TTC_S
+from rsu.safety.zones import Zone
+
+
+class ZoneConfig(BaseModel):
+    """One zone: a polygon on the ground plane and the rules of the lane it covers."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    name: str = Field(min_length=1, description="Unique zone label, reported in warnings.")
+    polygon: list[tuple[float, float]] = Field(
+        min_length=3, description="Vertices (x, y) in metres on the ground plane."
+    )
+    priority: int = Field(0, description="Where zones overlap the highest priority wins.")
+    speed_limit_kmh: float | None = Field(
+        None, gt=0, le=300, description="Speed limit in km/h; None disables speeding."
+    )
+    direction_deg: float | None = Field(
+        None,
+        ge=-360,
+        le=360,
+        description="Lane direction of travel, degrees counter-clockwise from +x; None "
+        "disables wrong-way.",
+    )
+    live_lane: bool = Field(
+        False, description="True where a stopped vehicle obstructs traffic (not a shoulder)."
+    )
+
+    def to_zone(self) -> Zone:
+        return Zone(
+            name=self.name,
+            polygon=self.polygon,  # type: ignore[arg-type]
+            priority=self.priority,
+            speed_limit_mps=None if self.speed_limit_kmh is None else self.speed_limit_kmh / 3.6,
+            direction_rad=None if self.direction_deg is None else math.radians(self.direction_deg),
+            live_lane=self.live_lane,
+        )
+
+
+class SafetyConfig(BaseModel):
+    """Thresholds and models of :class:`rsu.safety.engine.SafetyEngine`."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    horizon_s: float = Field(5.0, gt=0, le=30, description="Prediction horizon, s.")
+    motion_model: Literal["cv", "ca", "both"] = Field(
+        "ca",
+        description="Extrapolation for TTC/PET: constant velocity, constant acceleration "
+        "(seed 000), or both taking the earlier contact.",
+    )
+    stop_at_rest: bool = Field(
+        True, description="Under CA a braking road user stops instead of reversing."
+    )
+    ttc_warning_s: float = Field(3.0, gt=0, le=30, description="TTC at or below: warning, s.")
+    ttc_critical_s: float = Field(1.5, gt=0, le=30, description="TTC at or below: critical, s.")
+    ttc_info_s: float | None = Field(
+        None, gt=0, le=30, description="TTC at or below: info, s (None: no info level)."
+    )
+    pet_warning_s: float = Field(1.5, gt=0, le=30, description="PET at or below: warning, s.")
+    pet_critical_s: float | None = Field(
+        None, gt=0, le=30, description="PET at or below: critical, s (None: never critical)."
+    )
+    pedestrian_ttc_s: float = Field(
+        PEDESTRIAN_TTC_S,
+        gt=0,
+        le=30,
+        description="Vehicle–pedestrian TTC at or below: warning (seed 004).",
+    )
+    pedestrian_critical_s: float = Field(
+        1.5, gt=0, le=30, description="Vehicle–pedestrian TTC at or below: critical, s."
+    )
+    min_relative_speed_mps: float = Field(
+        0.5,
+        ge=0,
+        le=10,
+        description="Pairs moving relative to each other slower than this raise no TTC "
+        "warning (queued vehicles whose boxes touch through localisation noise).",
+    )
+    rear_end_max_deg: float = Field(
+        30.0, ge=0, le=180, description="SSAM: travel directions closer than this: rear-end."
+    )
+    crossing_min_deg: float = Field(
+        85.0, ge=0, le=180, description="SSAM: travel directions further than this: crossing."
+    )
+    pet_min_angle_deg: float = Field(
+        10.0, ge=0, lt=90, description="Paths closer to parallel than this get no PET."
+    )
+    moving_speed_mps: float = Field(
+        0.5, ge=0, le=10, description="Below this a road user has no direction of travel."
+    )
+    validity_s: float = Field(
+        1.0, gt=0, le=60, description="A warning is valid this long (valid_until = t + this)."
+    )
+    speeding_tolerance_kmh: float = Field(
+        5.0, ge=0, le=100, description="Speeding above the zone limit plus this, km/h."
+    )
+    speeding_critical_ratio: float = Field(
+        1.3, ge=1, le=5, description="Speeding at or above limit × this is critical."
+    )
+    wrong_way_min_deg: float = Field(
+        120.0, ge=90, le=180, description="Travel this far from the lane direction: wrong way."
+    )
+    wrong_way_min_speed_mps: float = Field(
+        2.0, ge=0, le=50, description="Wrong way needs at least this speed, m/s."
+    )
+    stopped_speed_mps: float = Field(
+        0.5, ge=0, le=10, description="Slower than this counts as stopped, m/s."
+    )
+    stopped_resume_speed_mps: float = Field(
+        1.0, ge=0, le=20, description="A stopped user moves again above this (hysteresis)."
+    )
+    stopped_after_s: float = Field(
+        10.0,
+        ge=0,
+        le=3600,
+        description="Stopped this long in a live lane: warning, s. Queues at a stop line are "
+        "normal: cover them with a higher-priority zone that is not a live lane.",
+    )
+    zones: list[ZoneConfig] = Field(default_factory=list, description="Zones in metres.")
+
+    @model_validator(mode="after")
+    def _consistent(self) -> SafetyConfig:
+        if self.ttc_critical_s > self.ttc_warning_s:
+            raise ValueError("ttc_critical_s must not exceed ttc_warning_s")
+        if self.ttc_info_s is not None and self.ttc_info_s < self.ttc_warning_s:
+            raise ValueError("ttc_info_s must not be below ttc_warning_s")
+        if self.pet_critical_s is not None and self.pet_critical_s > self.pet_warning_s:
+            raise ValueError("pet_critical_s must not exceed pet_warning_s")
+        if self.pedestrian_critical_s > self.pedestrian_ttc_s:
+            raise ValueError("pedestrian_critical_s must not exceed pedestrian_ttc_s")
+        if self.rear_end_max_deg > self.crossing_min_deg:
+            raise ValueError("rear_end_max_deg must not exceed crossing_min_deg")
+        if self.stopped_resume_speed_mps < self.stopped_speed_mps:
+            raise ValueError("stopped_resume_speed_mps must be >= stopped_speed_mps")
+        longest = max(self.ttc_warning_s, self.ttc_info_s or 0.0, self.pedestrian_ttc_s)
+        if self.horizon_s < longest:
+            raise ValueError(f"horizon_s ({self.horizon_s}) is shorter than a TTC threshold")
+        names = [z.name for z in self.zones]
+        if len(set(names)) != len(names):
+            raise ValueError(f"zones: duplicate names in {names}")
+        return self

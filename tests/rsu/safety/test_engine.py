@@ -1,0 +1,205 @@
+"""SafetyEngine end to end on small hand-built scenes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rsu.errors import InputError
+from rsu.safety.config import SafetyConfig, ZoneConfig
+from rsu.safety.engine import SafetyEngine, candidate_pairs
+from rsu.safety.pet import predicted_pet
+from rsu.safety.state import RoadUsers
+from rsu.safety.ttc import ttc_boxes
+
+
+def scene(rows: list[dict]) -> RoadUsers:
+    get = lambda k, d: np.array([r.get(k, d) for r in rows], dtype=float)  # noqa: E731
+    cls = [r.get("cls", "car") for r in rows]
+    ped = np.array([c == "pedestrian" for c in cls])
+    return RoadUsers(
+        id=np.array([r.get("id", 100 + k) for k, r in enumerate(rows)]),
+        cls=cls,
+        xy=get("xy", (0.0, 0.0)),
+        v=get("v", (0.0, 0.0)),
+        a=get("a", (0.0, 0.0)),
+        heading=get("h", 0.0),
+        length=np.where(ped, 0.5, get("L", 4.5)),
+        width=np.where(ped, 0.5, get("W", 1.8)),
+    )
+
+
+def rear_end(gap_centres: float) -> RoadUsers:
+    # follower at 20 m/s, leader ahead at 12 m/s, both 4.5 m long: TTC = (gap − 4.5) / 8
+    return scene([{"id": 1, "v": (20.0, 0)}, {"id": 2, "xy": (gap_centres, 0), "v": (12.0, 0)}])
+
+
+@pytest.mark.parametrize(("gap", "severity"), [(30.0, None), (20.0, "warning"), (14.0, "critical")])
+def test_rear_end_ttc_grades_and_advisory(gap: float, severity: str | None) -> None:
+    # gap 30: TTC 3.19 s (none); 20: 1.94 s (warning); 14: 1.19 s (critical)
+    out = SafetyEngine().step(rear_end(gap), 100.0)
+    if severity is None:
+        assert out == []
+        return
+    (w,) = out
+    assert (w.kind, w.severity, w.objects, w.conflict) == ("ttc", severity, (1, 2), "rear_end")
+    assert w.ttc_s == pytest.approx((gap - 4.5) / 8.0)
+    assert w.advisory_speed_mps == pytest.approx(12.0)  # match the leader (seed 002)
+    assert w.valid_until == pytest.approx(101.0) and w.t == 100.0
+    assert w.lat is None and w.lon is None
+    # located midway between the two at contact: follower front meets leader rear
+    assert w.x_m == pytest.approx(20.0 * w.ttc_s + 4.5 / 2, abs=1e-6) and w.y_m == 0.0
+
+
+def test_pedestrian_envelope_3s() -> None:
+    # car at 10 m/s towards a pedestrian standing in the lane; gap = d − 2.25 − 0.25
+    def run(d: float) -> list:
+        u = scene([{"id": 1, "v": (10.0, 0)}, {"id": 9, "cls": "pedestrian", "xy": (d, 0)}])
+        return SafetyEngine().step(u, 0.0)
+
+    (w,) = run(31.5)  # TTC 2.9 s
+    assert (w.kind, w.severity, w.objects) == ("pedestrian", "warning", (1, 9))
+    assert w.ttc_s == pytest.approx(2.9)
+    assert run(33.5) == []  # TTC 3.1 s
+    assert run(14.5)[0].severity == "critical"  # TTC 1.2 s
+
+
+def test_crossing_pet_warning() -> None:
+    # the hand-worked PET case (test_pet): A east, B north, PET 0.4 s, no contact
+    u = scene(
+        [
+            {"id": 1, "xy": (-20, 0), "v": (10.0, 0), "L": 4, "W": 2},
+            {"id": 2, "xy": (0, -30), "v": (0, 10.0), "h": np.pi / 2, "L": 4, "W": 2},
+        ]
+    )
+    (w,) = SafetyEngine(SafetyConfig(motion_model="cv")).step(u, 0.0)
+    assert (w.kind, w.severity, w.conflict) == ("pet", "warning", "crossing")
+    assert w.pet_s == pytest.approx(0.4) and w.ttc_s is None
+    assert (w.x_m, w.y_m) == pytest.approx((0.0, 0.0))
+
+
+def test_queue_with_touching_boxes_is_quiet() -> None:
+    # stopped queue whose noisy boxes overlap: no relative motion, no warning
+    u = scene(
+        [
+            {"xy": (0, 0)},
+            {"xy": (4.3, 0.1)},
+            {"xy": (8.7, 0)},
+            {"cls": "pedestrian", "xy": (2, 1.2)},
+        ]
+    )
+    assert SafetyEngine().step(u, 0.0) == []
+
+
+def test_geo_converter_fills_lat_lon() -> None:
+    def geo(xy: np.ndarray) -> np.ndarray:
+        return np.c_[48.0 + xy[:, 1] * 1e-5, 11.0 + xy[:, 0] * 1e-5]
+
+    (w,) = SafetyEngine(geo=geo).step(rear_end(20.0), 0.0)
+    assert w.lat == pytest.approx(48.0) and w.lon == pytest.approx(11.0 + w.x_m * 1e-5)
+    with pytest.raises(InputError, match="geo-converter"):
+        SafetyEngine(geo=lambda xy: xy[:, :1]).step(rear_end(20.0), 0.0)
+
+
+def test_dedup_across_frames() -> None:
+    e = SafetyEngine()
+    assert len(e.step(rear_end(20.0), 0.0)) == 1
+    assert e.step(rear_end(19.2), 0.1) == []  # same warning, still valid
+    assert e.step(rear_end(14.0), 0.2)[0].severity == "critical"  # escalated
+    assert len(e.step(rear_end(14.0), 1.2)) == 1  # renewed after expiry
+    e.reset()
+    assert len(e.step(rear_end(14.0), 1.3)) == 1
+
+
+def test_zone_rules_from_config() -> None:
+    cfg = SafetyConfig(
+        zones=[
+            ZoneConfig(
+                name="east",
+                polygon=[(-100, -1.75), (100, -1.75), (100, 1.75), (-100, 1.75)],
+                speed_limit_kmh=50,
+                direction_deg=0,
+                live_lane=True,
+            )
+        ],
+        stopped_after_s=2.0,
+    )
+    e = SafetyEngine(cfg)
+    u = scene(
+        [
+            # all moving apart, so no pair warnings
+            {"id": 1, "xy": (20, 0), "v": (20.0, 0)},  # 72 km/h: speeding, critical (≥ 65)
+            {"id": 2, "xy": (-60, 0), "v": (-8.0, 0), "h": np.pi},  # wrong way
+            {"id": 3, "xy": (0, 0)},  # stopped
+        ]
+    )
+    first = {(w.kind, w.objects) for w in e.step(u, 0.0)}
+    assert first == {("speeding", (1,)), ("wrong_way", (2,))}
+    later = e.step(u, 2.5)
+    assert {(w.kind, w.objects, w.zone) for w in later} >= {("stopped", (3,), "east")}
+    sp = next(w for w in e.step(u, 10.0) if w.kind == "speeding")
+    assert sp.severity == "critical" and sp.speed_mps == pytest.approx(20.0)
+    assert (sp.x_m, sp.y_m) == (20.0, 0.0)
+
+
+def test_motion_models() -> None:
+    # braking leader (test_ttc): CV sees nothing, CA (stop at rest) 2.6 s, both → 2.6 s;
+    # leader 20 m ahead at 10 m/s braking 5 m/s², follower steady 10 m/s, 4 m boxes
+    u = scene(
+        [
+            {"id": 1, "v": (10.0, 0), "L": 4, "W": 2},
+            {"id": 2, "xy": (20.0, 0), "v": (10.0, 0), "a": (-5.0, 0), "L": 4, "W": 2},
+        ]
+    )
+    for model, expected in (("cv", np.inf), ("ca", 2.6), ("both", 2.6)):
+        a = SafetyEngine(SafetyConfig(motion_model=model)).assess(u)
+        assert a.ttc_s[0] == pytest.approx(expected)
+    # at contact the follower closes at 10 m/s on the stopped leader
+    assert SafetyEngine().assess(u).rel_speed_mps[0] == pytest.approx(10.0)
+
+
+def test_prefilter_loses_nothing() -> None:
+    rng = np.random.default_rng(11)
+    for _ in range(5):
+        n = 30
+        u = RoadUsers(
+            id=np.arange(n),
+            cls=rng.choice(["car", "truck", "pedestrian"], n),
+            xy=rng.uniform(-40, 40, (n, 2)),
+            v=rng.uniform(-12, 12, (n, 2)),
+            a=rng.uniform(-3, 3, (n, 2)),
+            heading=rng.uniform(-np.pi, np.pi, n),
+            length=rng.uniform(0.5, 10, n),
+            width=rng.uniform(0.5, 2.5, n),
+        )
+        i, j = np.triu_indices(n, 1)
+        full = ttc_boxes(u, i, j, model="ca", horizon_s=5.0)
+        full_pet = predicted_pet(u, i, j, model="ca").pet_s
+        arrive = predicted_pet(u, i, j, model="ca").t_arrive_s
+        ci, cj, ttc_ok = candidate_pairs(u, 5.0)
+        kept = set(zip(ci.tolist(), cj.tolist(), strict=True))
+        kept_ttc = set(zip(ci[ttc_ok].tolist(), cj[ttc_ok].tolist(), strict=True))
+        ped = u.is_pedestrian
+        for k in range(i.size):
+            key = (int(i[k]), int(j[k]))
+            if ped[i[k]] and ped[j[k]]:
+                assert key not in kept
+                continue
+            if np.isfinite(full[k]):
+                assert key in kept_ttc
+            if np.isfinite(full_pet[k]) and arrive[k] <= 5.0:
+                assert key in kept
+        assert len(kept) < i.size  # the bound drops something on a 80 m scene
+        # and the engine reports the same TTCs as the exhaustive computation
+        a = SafetyEngine().assess(u)
+        lookup = dict(zip(zip(i.tolist(), j.tolist(), strict=True), full.tolist(), strict=True))
+        np.testing.assert_allclose(a.ttc_s, [lookup[(p, q)] for p, q in zip(a.i, a.j, strict=True)])
+
+
+def test_bad_input() -> None:
+    e = SafetyEngine()
+    assert e.step(RoadUsers.empty(), 0.0) == []
+    with pytest.raises(InputError, match="expected RoadUsers"):
+        e.step({"xy": []}, 0.0)  # type: ignore[arg-type]
+    with pytest.raises(InputError, match="finite"):
+        e.step(rear_end(20.0), float("nan"))
