@@ -23,6 +23,7 @@ import queue
 import socket
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -279,6 +280,8 @@ class QueueStats:
     errors: int = 0
     depth_max: int = 0
     per_publisher_errors: dict[str, int] = field(default_factory=dict)
+    #: put → handed to every publisher, ms (the newest 10 000 messages).
+    delays_ms: deque[float] = field(default_factory=lambda: deque(maxlen=10_000))
 
 
 class PublishQueue:
@@ -291,14 +294,14 @@ class PublishQueue:
     def __init__(self, publishers: Sequence[Publisher], maxsize: int = 256) -> None:
         self.publishers = list(publishers)
         self.stats = QueueStats()
-        self._q: queue.Queue[Message | None] = queue.Queue(maxsize=maxsize)
+        self._q: queue.Queue[tuple[float, Message] | None] = queue.Queue(maxsize=maxsize)
         self._thread = threading.Thread(target=self._run, name="publish", daemon=True)
         self._thread.start()
 
     def put(self, message: Message) -> None:
         while True:
             try:
-                self._q.put_nowait(message)
+                self._q.put_nowait((time.perf_counter(), message))
                 break
             except queue.Full:
                 with contextlib.suppress(queue.Empty):
@@ -313,10 +316,11 @@ class PublishQueue:
 
     def _run(self) -> None:
         while True:
-            msg = self._q.get()
-            if msg is None:
+            item = self._q.get()
+            if item is None:
                 self._q.task_done()
                 return
+            t_put, msg = item
             for pub in self.publishers:
                 try:
                     pub.publish(msg)
@@ -328,6 +332,7 @@ class PublishQueue:
                     )
                     log.warning("%s failed to publish: %s", name, exc)
             self.stats.published += 1
+            self.stats.delays_ms.append((time.perf_counter() - t_put) * 1e3)
             self._q.task_done()
 
     def flush(self, timeout: float = 5.0) -> bool:
