@@ -143,7 +143,12 @@ class UdpConfig(BaseModel):
 class SecurityConfig(BaseModel):
     model_config = _STRICT
     key_file: str | None = Field(None, description="HMAC-SHA256 key file (raw bytes or hex).")
-    key_id: str = Field("k1", pattern=r"^[A-Za-z0-9_.-]{1,32}$", description="Key identifier.")
+    key_id: str | None = Field(
+        None,
+        pattern=RSU_ID_PATTERN,
+        description="Key identifier in the signed envelope; the server looks the key up by it "
+        "and expects it to equal rsu_id (default: rsu_id).",
+    )
 
 
 class StorageConfig(BaseModel):

@@ -1,0 +1,230 @@
+# Example edge configuration for `rsu run --config /etc/rsu/rsu.yaml` (schema: rsu/config.py).
+#
+# Every field the schema knows is listed here with a comment; delete what you keep at its
+# default. Unknown or misspelt fields are rejected at start-up with the field's name, and
+# `rsu doctor --config /etc/rsu/rsu.yaml` checks camera, models, clock, disk and network
+# before you start the service. Units: metres, seconds, degrees, pixels unless stated.
+
+# This unit's id: letters, digits, '_' and '-' (1-64). It is part of every Zenoh key
+# (rsu/<rsu_id>/objects ...) and of the server's archive path, so keep it stable; in a
+# city deployment its prefix selects the archiver partition (see deploy/zenoh/README.md).
+rsu_id: district-a-001
+# Wire encoding of messages: json (the contract, readable) or cbor (same fields, smaller).
+message_format: json
+
+source:
+  # The camera: a video file, rtsp://user:pass@host/path, usb:N (/dev/videoN) or
+  # sim:<scenario>. Credentials in an RTSP URI are hidden in logs and status messages.
+  uri: rtsp://rsu:change-me@192.168.10.20:554/stream1
+  # Seed of a sim: source (ignored for real cameras).
+  sim_seed: 0
+  # First reconnect delay after the camera drops, s; doubles on every failed attempt...
+  backoff_initial_s: 0.5
+  # ...up to this longest delay, s.
+  backoff_max_s: 30.0
+
+preprocess:
+  # Contrast enhancement (CLAHE on the L channel): auto = only when the scene is dark.
+  clahe: auto
+  # Mean luminance (0-255) below which `auto` counts the scene as dark.
+  dark_luminance: 60.0
+  # Register every frame to a reference frame against pole sway (costs ~5-17 ms/frame).
+  stabilize: false
+
+detector:
+  # KIND[:MODEL]: motion (weight-free), fastestdet[:PATH], yolo:PATH (ultralytics ONNX
+  # export). See deploy/JETSON_PI.md for the choice by hardware.
+  spec: fastestdet:/var/lib/rsu/models/FastestDet.onnx
+  # Minimum detection confidence 0-1; null = the detector's own default.
+  conf_threshold: null
+  # Run the detector only where the motion detector sees motion (saves CPU on quiet roads).
+  motion_gate: true
+  # Region of interest, image pixels [x, y] (at least 3 vertices); null = whole frame.
+  # Detections whose bottom-centre falls outside are dropped.
+  roi_polygon:
+    - [0, 200]
+    - [1280, 200]
+    - [1280, 720]
+    - [0, 720]
+
+keypoints:
+  # Run the 12-keypoint network on vehicle boxes (feeds self-calibration and localisation).
+  enabled: true
+  # ONNX model path; null = the model shipped in the package (keypoints/models/).
+  model: null
+  # Boxes smaller than this (px, shorter side) get no keypoints: too few pixels.
+  min_box_px: 16.0
+
+calibration:
+  # self: calibrate from passing vehicles (no survey needed); fixed: use `fixed` below.
+  mode: self
+  # A surveyed camera, used only when mode is fixed (may be null otherwise).
+  fixed:
+    # Focal length, px.
+    f_px: 1100.0
+    # Camera height above the road surface, m.
+    height_m: 8.5
+    # Optical axis below the horizon, deg (positive looking down).
+    tilt_deg: 18.0
+    # Roll about the optical axis, deg (positive: the horizon's right end drops).
+    roll_deg: 0.0
+    # Principal point x, px; null = the image centre.
+    cx: null
+    # Principal point y, px; null = the image centre.
+    cy: null
+    # Tsai radial distortion, 1/px^2 (0 = none).
+    k1: 0.0
+  # Vehicle template JSON (DESIGN.md "Template file"); null = the built-in classes.
+  template: null
+  # Visible keypoints an observation needs before it feeds the solver (4-12).
+  min_keypoints: 6
+  # At most one observation per track per this many seconds (decorrelates samples).
+  observe_every_s: 0.5
+  # Period of the background refinement, s.
+  refine_every_s: 2.0
+
+geo:
+  # Camera latitude, WGS84 degrees; null = no lat/lon in messages (metres only).
+  lat: 48.858370
+  # Camera longitude, WGS84 degrees.
+  lon: 2.294481
+  # Bearing of the optical axis, degrees clockwise from north (a compass bearing).
+  azimuth_deg: 135.0
+  # Ellipsoidal height of the ground below the camera, m.
+  alt_m: 35.0
+
+tracking:
+  # Ground-plane filter: cv (constant velocity), ca (constant acceleration) or baseline
+  # (seed-003: every 5th frame, moving average of 3).
+  ground_model: ca
+  # Drop a track not seen for this long, s.
+  max_age_s: 1.0
+
+safety:
+  # How far ahead road users are extrapolated, s (at least the longest TTC threshold).
+  horizon_s: 5.0
+  # Extrapolation for TTC/PET: cv, ca (seed 000's generalised TTC) or both (earlier contact).
+  motion_model: ca
+  # Under ca a braking road user stops instead of reversing.
+  stop_at_rest: true
+  # TTC at or below this: warning, s.
+  ttc_warning_s: 3.0
+  # TTC at or below this: critical, s (not above ttc_warning_s).
+  ttc_critical_s: 1.5
+  # TTC at or below this: info, s (not below ttc_warning_s); null = no info level.
+  ttc_info_s: null
+  # Post-encroachment time at or below this: warning, s.
+  pet_warning_s: 1.5
+  # PET at or below this: critical, s; null = PET is never critical.
+  pet_critical_s: null
+  # Vehicle-pedestrian TTC at or below this: warning, s (seed 004).
+  pedestrian_ttc_s: 3.0
+  # Vehicle-pedestrian TTC at or below this: critical, s.
+  pedestrian_critical_s: 1.5
+  # Pairs closing slower than this raise no TTC warning (queues touching through noise), m/s.
+  min_relative_speed_mps: 0.5
+  # SSAM conflict types: travel directions closer than this are rear-end, deg...
+  rear_end_max_deg: 30.0
+  # ...further than this are crossing (in between: lane change), deg.
+  crossing_min_deg: 85.0
+  # Paths closer to parallel than this get no PET, deg.
+  pet_min_angle_deg: 10.0
+  # Below this speed a road user has no direction of travel, m/s.
+  moving_speed_mps: 0.5
+  # A warning is valid this long after its frame (valid_until = ts + this), s.
+  validity_s: 1.0
+  # Speeding means above the zone limit plus this, km/h.
+  speeding_tolerance_kmh: 5.0
+  # Speeding at or above limit x this is critical.
+  speeding_critical_ratio: 1.3
+  # Travel at least this far from the lane direction is wrong-way, deg.
+  wrong_way_min_deg: 120.0
+  # Wrong-way needs at least this speed, m/s.
+  wrong_way_min_speed_mps: 2.0
+  # Slower than this counts as stopped, m/s...
+  stopped_speed_mps: 0.5
+  # ...and moving again only above this (hysteresis), m/s.
+  stopped_resume_speed_mps: 1.0
+  # Stopped this long in a live lane raises a warning, s.
+  stopped_after_s: 10.0
+  # Zones on the ground plane (scene frame, metres: origin below the camera, y along the
+  # view). Where zones overlap the highest priority wins.
+  zones:
+    # Unique label, reported in warnings.
+    - name: northbound
+      # Vertices [x, y] in metres (at least 3).
+      polygon: [[-7.0, 10.0], [0.0, 10.0], [0.0, 80.0], [-7.0, 80.0]]
+      # Higher wins where zones overlap.
+      priority: 0
+      # Posted limit, km/h; null disables speeding in this zone.
+      speed_limit_kmh: 50
+      # Lane direction of travel, deg counter-clockwise from +x (90 = along +y);
+      # null disables wrong-way in this zone.
+      direction_deg: 90
+      # true where a stopped vehicle obstructs traffic (not a shoulder or a stop line).
+      live_lane: true
+
+zenoh:
+  # Publish objects/warnings/calibration/status on Zenoh and answer rsu/<id>/nearby.
+  enabled: true
+  # peer: talk directly to vehicles and the server; client: go through a router (city).
+  # These fields override the same settings of config_file.
+  mode: peer
+  # Endpoints to connect to (the back office's router or the server's listener).
+  connect:
+    - tcp/10.0.0.10:7447
+  # Endpoints to listen on, so vehicles on the roadside network can connect to this unit.
+  listen:
+    - tcp/0.0.0.0:7447
+  # Discover peers (vehicles) by UDP multicast on the local network.
+  multicast_scouting: true
+  # A Zenoh JSON5 config to start from (TLS, interfaces, QoS): copy deploy/zenoh/rsu-peer.json5
+  # here (the edge image ships it in /usr/share/rsu/zenoh/); null = Zenoh's defaults.
+  config_file: /etc/rsu/zenoh.json5
+
+udp:
+  # Where each message is also sent as UDP datagrams: unicast, multicast or broadcast.
+  targets:
+    # Address (a x.x.x.255 address enables broadcast, 224.0.0.0/4 is multicast)...
+    - host: 239.20.0.1
+      # ...and UDP port.
+      port: 5005
+  # Largest datagram payload, bytes; bigger messages go as numbered chunks.
+  mtu: 1400
+  # Multicast hop limit (1 = this network segment only).
+  multicast_ttl: 1
+
+security:
+  # HMAC-SHA256 key (raw bytes, or hex text) signing every message; null = unsigned.
+  # Provisioning: deploy/JETSON_PI.md "Keys for signed messages".
+  key_file: /etc/rsu/hmac.key
+  # Key identifier carried in each signed message. It must equal rsu_id: the server looks
+  # the secret up by key id (auth.hmac_keys) and rejects a message whose rsu_id differs.
+  key_id: district-a-001
+
+storage:
+  # Edge ring-buffer database (results + JPEG snapshots); the folder must be writable.
+  path: /var/lib/rsu/edge.db
+  # Keep results this long, h (seed 001: 6 h); the oldest are evicted first.
+  retention_h: 6.0
+  # Upper bound on stored data, MB (whichever of the two limits comes first).
+  max_mb: 2048.0
+  # JPEG snapshot period, s (0 = no snapshots).
+  snapshot_every_s: 10.0
+
+backhaul:
+  # Back-office base URL; null = no back-haul (store-and-forward resends after outages).
+  url: http://10.0.0.10:8080
+  # Bearer token for the server's HTTP ingest (one of the server's auth.write_tokens).
+  token: change-me-ingest-token
+  # Messages per ingest request.
+  batch: 500
+  # Wait after a failed send before retrying, s.
+  retry_s: 2.0
+
+metrics:
+  # HTTP port for Prometheus /metrics and /healthz; null = off (the container and
+  # systemd health checks use 9100).
+  port: 9100
+  # Address it binds; 0.0.0.0 lets a Prometheus server scrape it over the network.
+  host: 0.0.0.0
