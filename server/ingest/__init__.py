@@ -1,0 +1,1 @@
+"""Ingest: UDP, Zenoh and HTTP all feed one validated pipeline."""
