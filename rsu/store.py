@@ -233,6 +233,24 @@ class EdgeStore:
             )
             self.stats.acked += len(ids)
 
+    def pending_snapshots(self, limit: int = 16) -> list[tuple[int, float, bytes]]:
+        """Oldest snapshots not yet uploaded: (id, ts, jpeg)."""
+        with self._lock:
+            rows = self._db.execute(
+                "SELECT id, ts, jpeg FROM snapshots WHERE acked = 0 ORDER BY id LIMIT ?",
+                (int(limit),),
+            ).fetchall()
+        return [(int(r[0]), float(r[1]), bytes(r[2])) for r in rows]
+
+    def ack_snapshots(self, ids: Sequence[int]) -> None:
+        """Mark snapshots as uploaded."""
+        if not ids:
+            return
+        with self._lock:
+            self._db.executemany(
+                "UPDATE snapshots SET acked = 1 WHERE id = ?", [(int(i),) for i in ids]
+            )
+
     def snapshots_between(self, start: float, end: float) -> list[tuple[float, bytes]]:
         with self._lock:
             rows = self._db.execute(

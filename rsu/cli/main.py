@@ -15,6 +15,7 @@ import sys
 from collections.abc import Sequence
 
 from calibration.errors import CalibrationError
+from keypoints.errors import KeypointError
 from rsu.errors import RsuError
 
 log = logging.getLogger(__name__)
@@ -75,7 +76,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     configure_logging(args.verbose)
     try:
         result = args.func(args)
-    except (RsuError, CalibrationError, FileNotFoundError, json.JSONDecodeError) as exc:
+    except (
+        RsuError, CalibrationError, KeypointError, FileNotFoundError, json.JSONDecodeError
+    ) as exc:
         print(f"rsu {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -1,0 +1,172 @@
+"""``rsu bench pipeline``: per-stage time and frame rate of the edge pipeline.
+
+A simulated scene (default ``highway``, 1280×720) is first rendered to an MP4 file so that
+both runs below decode real video: (1) decode + detector alone, (2) the whole pipeline
+(preprocess, detector, tracker, keypoints, localisation, filters, safety, message
+encoding and publishing to a local UDP socket) on the same file. Reported: fps of both,
+their ratio (the issue's goal: pipeline within 1.5× of decode + detector), per-stage
+milliseconds, vehicles in view, the frame→publish latency beyond inference (p99), and the
+process's peak resident memory.
+
+The pipeline runs with a fixed camera (the simulator's) so that every stage works from
+the first frame, as it does on a calibrated unit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import resource
+import socket
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rsu.bench.report import emit, format_table
+
+log = logging.getLogger(__name__)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("pipeline", help="per-stage ms and fps of the edge pipeline")
+    p.add_argument("--json", action="store_true", help="one JSON document on stdout")
+    p.add_argument("--scenario", default="highway", help="simulated scene (default highway)")
+    p.add_argument("--seconds", type=float, default=10.0, help="clip length, s (default 10)")
+    p.add_argument("--detector", default="fastestdet", help="detector spec (default fastestdet)")
+    p.add_argument("--video", help="use this video file instead of rendering one")
+    p.set_defaults(func=cmd_bench)
+
+
+def render_clip(scenario: str, seconds: float, out: Path, start: float = 20.0) -> tuple[Any, int]:
+    """Render ``seconds`` of ``scenario`` (from ``start`` s, when traffic has filled the
+    scene) to an MP4; returns the simulator's camera and the mean vehicles in view."""
+    import cv2
+
+    from rsu.sim.scenario import load_scenario
+    from rsu.sim.simulation import Simulation
+
+    sc = load_scenario(scenario)
+    sc = sc.model_copy(update={"duration": min(sc.duration, start + seconds)})
+    sim = Simulation(sc, seed=0)
+    writer = cv2.VideoWriter(str(out), cv2.VideoWriter_fourcc(*"mp4v"), sim.fps, sim.size)
+    in_view = []
+    for _, img, truth in sim.frames(seconds, start=min(start, sc.duration - seconds)):
+        writer.write(img)
+        in_view.append(sum(1 for u in truth.users if u.box is not None))
+    writer.release()
+    return sim.camera, round(float(np.mean(in_view))) if in_view else 0
+
+
+def _decode_detect(path: Path, spec: str) -> dict[str, float]:
+    import cv2
+
+    from rsu.detect import create_detector
+
+    det = create_detector(spec)
+    cap = cv2.VideoCapture(str(path))
+    n, t_dec, t_det = 0, 0.0, 0.0
+    t0 = time.perf_counter()
+    while True:
+        a = time.perf_counter()
+        ok, img = cap.read()
+        b = time.perf_counter()
+        if not ok:
+            break
+        det.detect(img)
+        t_dec += b - a
+        t_det += time.perf_counter() - b
+        n += 1
+    wall = time.perf_counter() - t0
+    return {"frames": n, "fps": n / wall, "decode_ms": 1e3 * t_dec / n,
+            "detect_ms": 1e3 * t_det / n}
+
+
+def _pipeline(path: Path, spec: str, camera: Any) -> dict[str, Any]:
+    from rsu.config import validate_config
+    from rsu.service import EdgeService
+    from rsu.sources import FileSource
+
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    rx.setblocking(False)
+    pose = camera.pose()
+    with tempfile.TemporaryDirectory(prefix="rsu-bench-") as tmp:
+        cfg = validate_config({
+            "detector": {"spec": spec},
+            "calibration": {"mode": "fixed", "fixed": {
+                "f_px": camera.f, "height_m": pose.height, "tilt_deg": math.degrees(pose.tilt),
+                "roll_deg": math.degrees(pose.roll), "cx": camera.cx, "cy": camera.cy}},
+            "zenoh": {"enabled": False},
+            "udp": {"targets": [{"host": "127.0.0.1", "port": rx.getsockname()[1]}]},
+            "storage": {"path": str(Path(tmp) / "edge.db"), "snapshot_every_s": 0},
+        }, "bench")
+        t0 = time.perf_counter()
+        with EdgeService(cfg, source=FileSource(path)) as svc:
+            n = svc.run()
+            wall = time.perf_counter() - t0
+            stage = dict(svc.pipeline.stage_ms)
+            svc.queue.flush(5.0)
+            lat = np.asarray(svc.latency_ms)
+            # Beyond inference: the frame's processing minus detector and keypoint time,
+            # plus the wait in the publish queue until the datagram was sent (p99 of each
+            # added: an upper bound of the p99 of the sum).
+            beyond = np.asarray(svc.beyond_inference_ms)
+            queue_ms = np.asarray(svc.queue.stats.delays_ms)
+    rx.close()
+    return {
+        "frames": n,
+        "fps": n / wall,
+        "stage_ms": stage,
+        "latency_p99_ms": float(np.percentile(lat, 99)),
+        "latency_beyond_inference_p99_ms": float(
+            np.percentile(beyond, 99) + np.percentile(queue_ms, 99)
+        ),
+    }
+
+
+def run_bench(scenario: str, seconds: float, spec: str, video: str | None) -> dict[str, Any]:
+    with tempfile.TemporaryDirectory(prefix="rsu-bench-clip-") as tmp:
+        if video:
+            path = Path(video)
+            from rsu.sim.scenario import load_scenario
+
+            camera = load_scenario(scenario).camera.camera()
+            vehicles = None
+        else:
+            path = Path(tmp) / "clip.mp4"
+            camera, vehicles = render_clip(scenario, seconds, path)
+        base = _decode_detect(path, spec)
+        full = _pipeline(path, spec, camera)
+    rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    return {
+        "scenario": scenario,
+        "detector": spec,
+        "image_size": list(camera.image_size or ()),
+        "vehicles_in_view_mean": vehicles,
+        "decode_detect": base,
+        "pipeline": full,
+        "ratio_pipeline_to_decode_detect": base["fps"] / full["fps"],
+        "peak_rss_mb": rss_mb,
+    }
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    res = run_bench(args.scenario, args.seconds, args.detector, args.video)
+    rows = [{"stage": k, "ms": v} for k, v in res["pipeline"]["stage_ms"].items()]
+    table = "\n".join([
+        f"scene {res['scenario']} {res['image_size']}, detector {res['detector']}, "
+        f"~{res['vehicles_in_view_mean']} vehicles in view",
+        f"decode+detect: {res['decode_detect']['fps']:.1f} fps; "
+        f"pipeline: {res['pipeline']['fps']:.1f} fps; "
+        f"ratio {res['ratio_pipeline_to_decode_detect']:.2f}",
+        f"latency p99 {res['pipeline']['latency_p99_ms']:.1f} ms "
+        f"(beyond inference {res['pipeline']['latency_beyond_inference_p99_ms']:.1f} ms); "
+        f"peak RSS {res['peak_rss_mb']:.0f} MB",
+        format_table(rows, ["stage", "ms"]),
+    ])
+    emit(res, table, args.json)
+    return 0

@@ -1,0 +1,65 @@
+"""``rsu demo``: the whole stack on the built-in simulated scene (DESIGN.md CLI contract)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Any
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "demo", help="run the whole stack (edge, self-calibration, server) on a simulated scene"
+    )
+    p.add_argument("--duration", type=float, default=60.0, metavar="S",
+                   help="simulated seconds of traffic (default 60)")
+    p.add_argument("--scenario", default="intersection", help="built-in scenario or YAML file")
+    p.add_argument("--seed", type=int, default=0, help="simulation seed")
+    p.add_argument("--keep", metavar="DIR", help="keep the archive and edge store in DIR")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.set_defaults(func=run)
+
+
+def _fmt(v: Any, unit: str = "", digits: int = 2) -> str:
+    if v is None:
+        return "n/a"
+    if isinstance(v, float):
+        return f"{v:.{digits}f}{unit}"
+    return f"{v}{unit}"
+
+
+def run(args: argparse.Namespace) -> int:
+    from rsu.cli.main import CliError, emit_json
+    from rsu.demo import run_demo
+
+    if not 1.0 <= args.duration <= 3600.0:
+        raise CliError(f"--duration must be within 1..3600 s, got {args.duration}")
+    s = run_demo(args.duration, scenario=args.scenario, seed=args.seed, workdir=args.keep)
+    if args.json:
+        emit_json(s)
+        return 0
+    c = s["conflicts"]
+    rows = [
+        ("frames processed / skipped", f"{s['frames_processed']} / {s['frames_skipped']}"),
+        ("wall time", _fmt(s["wall_s"], " s", 1)),
+        ("calibrated (version, vehicles)",
+         f"{s['calibrated']} (v{s['calib_version']}, {s['calibration_vehicles']})"),
+        ("focal length error", _fmt(s["f_error_pct"], " %")),
+        ("camera height error", _fmt(s["height_error_pct"], " %")),
+        ("tilt / roll error",
+         f"{_fmt(s['tilt_error_deg'], ' deg')} / {_fmt(s['roll_error_deg'], ' deg')}"),
+        ("position RMSE (<= 60 m)", _fmt(s["position_rmse_m"], " m")),
+        ("speed MAE", _fmt(s["speed_mae_kmh"], " km/h")),
+        ("conflicts TTC<3s found", f"{c['found']} of {c['true_conflicts']} "
+                                   f"(recall {_fmt(c['recall'])}, precision "
+                                   f"{_fmt(c['precision'])})"),
+        ("objects sent / received", f"{s['objects_sent']} / {s['objects_received']}"),
+        ("warnings sent / received", f"{s['warnings_sent']} / {s['warnings_received']}"),
+        ("archive files", str(len(s["archive_files"]))),
+        ("latency p99 (frame -> publish)", _fmt(s["latency_p99_ms"], " ms", 1)),
+    ]
+    width = max(len(r[0]) for r in rows)
+    sys.stdout.write(f"rsu demo: {s['scenario']}, {s['duration_s']:.0f} s of simulated traffic\n")
+    for name, value in rows:
+        sys.stdout.write(f"  {name.ljust(width)}  {value}\n")
+    return 0

@@ -1,0 +1,165 @@
+"""Scoring the edge pipeline against the simulator's ground truth.
+
+Used by ``rsu demo``, ``rsu bench pipeline`` and the end-to-end tests. Per frame, tracked
+boxes are matched to the true road users' boxes (Hungarian on IoU ≥ 0.3); each track id is
+then mapped to the truth id it matched most often. Figures:
+
+* calibration error: f, height (percent), tilt, roll (degrees) of the current camera;
+* position RMSE of localised objects within ``max_range_m`` of the camera, with the truth
+  expressed in the true camera's scene frame (origin below the camera, y along the optical
+  axis) — the frame the pipeline reports in;
+* speed MAE of objects whose track is at least ``settle_s`` old;
+* conflicts: a true conflict (minimum TTC < ``ttc_s``, or PET < ``pet_s``) counts as found
+  when a ttc/pedestrian (resp. pet) warning named the same pair within ``window_s`` of its
+  time. Precision: warned pairs whose true minimum TTC is below ``ttc_s + margin_s`` (or
+  PET below ``pet_s + margin_s``) over all warned pairs (of any kind).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter, defaultdict
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from calibration.camera import Camera, _yaw_matrix
+from rsu.detections import box_iou
+from rsu.pipeline import FrameResult
+
+_MIN_IOU = 0.3
+
+
+def scene_xy(true_camera: Camera, world_xy: np.ndarray) -> np.ndarray:
+    """(N, 2) world ground points → the true camera's scene frame (DESIGN.md)."""
+    pose = true_camera.pose()
+    a = _yaw_matrix(pose.yaw)[:2, :2]
+    return (np.asarray(world_xy, float) - [pose.x, pose.y]) @ a.T
+
+
+@dataclass
+class Scorer:
+    """Accumulates per-frame comparisons; :meth:`summary` gives the figures."""
+
+    true_camera: Camera
+    conflicts: list[Any] = field(default_factory=list)
+    max_range_m: float = 60.0
+    settle_s: float = 1.0
+    ttc_s: float = 3.0
+    pet_s: float = 1.5
+    margin_s: float = 1.0
+    window_s: float = 3.0
+    pos_err: list[float] = field(default_factory=list)
+    speed_err: list[float] = field(default_factory=list)
+    matches: int = 0
+    truth_seen: int = 0
+    track_votes: dict[int, Counter] = field(default_factory=lambda: defaultdict(Counter))
+    warned: dict[tuple[str, tuple[int, int]], list[float]] = field(
+        default_factory=lambda: defaultdict(list)
+    )
+    first_seen: dict[int, float] = field(default_factory=dict)
+    t0: float | None = None
+
+    def add(self, result: FrameResult) -> None:
+        truth = result.frame.truth
+        if truth is None:
+            return
+        t_rel = float(truth.t)
+        if self.t0 is None:
+            self.t0 = result.frame.ts - t_rel
+        users = [u for u in truth.users if u.box is not None]
+        self.truth_seen += len(users)
+        n = len(result.objects.objects)
+        if n and users:
+            pred_boxes = np.asarray(result.detections.xyxy, float)
+            true_boxes = np.array([u.box for u in users], float)
+            iou = box_iou(pred_boxes, true_boxes)
+            rows, cols = linear_sum_assignment(-iou)
+            for r, c in zip(rows, cols, strict=True):
+                if iou[r, c] < _MIN_IOU:
+                    continue
+                self.matches += 1
+                obj = result.objects.objects[r]
+                u = users[c]
+                self.track_votes[obj.id][u.id] += 1
+                self.first_seen.setdefault(obj.id, t_rel)
+                if obj.x_m is None or obj.y_m is None:
+                    continue
+                txy = scene_xy(self.true_camera, np.asarray(u.xy).reshape(1, 2))[0]
+                if np.hypot(*txy) <= self.max_range_m:
+                    self.pos_err.append(float(np.hypot(obj.x_m - txy[0], obj.y_m - txy[1])))
+                if obj.speed_mps is not None and t_rel - self.first_seen[obj.id] >= self.settle_s:
+                    self.speed_err.append(abs(obj.speed_mps - float(u.speed)))
+        if result.warnings is not None:
+            for w in result.warnings.warnings:
+                if len(w.objects) == 2:
+                    kind = "pet" if w.kind == "pet" else "ttc" if w.kind in (
+                        "ttc", "pedestrian") else None
+                    if kind:
+                        pair = tuple(sorted(int(i) for i in w.objects))
+                        self.warned[(kind, pair)].append(t_rel)
+
+    def _truth_id(self, track_id: int) -> int | None:
+        votes = self.track_votes.get(track_id)
+        return votes.most_common(1)[0][0] if votes else None
+
+    def conflict_scores(self) -> dict[str, Any]:
+        """Recall over true TTC < ttc_s conflicts and precision over warned pairs."""
+        truth_min: dict[tuple[str, tuple[int, int]], tuple[float, float]] = {}
+        for c in self.conflicts:
+            key = (c.kind, tuple(sorted(int(i) for i in c.ids)))
+            if key not in truth_min or c.value_s < truth_min[key][0]:
+                truth_min[key] = (float(c.value_s), float(c.t))
+        warned_truth: dict[tuple[int, int], list[float]] = defaultdict(list)
+        for (_kind, pair), times in self.warned.items():
+            a, b = (self._truth_id(p) for p in pair)
+            if a is None or b is None or a == b:
+                continue
+            warned_truth[(min(a, b), max(a, b))].extend(times)
+        targets = [k for k, (v, _) in truth_min.items()
+                   if (k[0] == "ttc" and v < self.ttc_s) or (k[0] == "pet" and v < self.pet_s)]
+        found = sum(
+            1 for key in targets
+            if any(abs(t - truth_min[key][1]) <= self.window_s
+                   for t in warned_truth.get(key[1], []))
+        )
+        good = 0
+        for pair in warned_truth:
+            v_ttc = truth_min.get(("ttc", pair), (math.inf, 0.0))[0]
+            v_pet = truth_min.get(("pet", pair), (math.inf, 0.0))[0]
+            if v_ttc < self.ttc_s + self.margin_s or v_pet < self.pet_s + self.margin_s:
+                good += 1
+        return {
+            "true_conflicts": len(targets),
+            "found": found,
+            "recall": found / len(targets) if targets else None,
+            "warned_pairs": len(warned_truth),
+            "precision": good / len(warned_truth) if warned_truth else None,
+        }
+
+    def calibration_errors(self, camera: Camera | None) -> dict[str, float | None]:
+        if camera is None:
+            return {"f_error_pct": None, "height_error_pct": None, "tilt_error_deg": None,
+                    "roll_error_deg": None}
+        t, e = self.true_camera.pose(), camera.pose()
+        return {
+            "f_error_pct": 100 * (camera.f - self.true_camera.f) / self.true_camera.f,
+            "height_error_pct": 100 * (e.height - t.height) / t.height,
+            "tilt_error_deg": math.degrees(e.tilt - t.tilt),
+            "roll_error_deg": math.degrees(e.roll - t.roll),
+        }
+
+    def summary(self, camera: Camera | None) -> dict[str, Any]:
+        pe = np.asarray(self.pos_err)
+        se = np.asarray(self.speed_err)
+        return {
+            **self.calibration_errors(camera),
+            "position_rmse_m": float(np.sqrt(np.mean(pe**2))) if pe.size else None,
+            "position_samples": int(pe.size),
+            "speed_mae_kmh": float(np.mean(se) * 3.6) if se.size else None,
+            "speed_samples": int(se.size),
+            "detection_recall": self.matches / self.truth_seen if self.truth_seen else None,
+            "conflicts": self.conflict_scores(),
+        }

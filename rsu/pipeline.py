@@ -1,0 +1,616 @@
+"""The edge pipeline: one frame in, objects and warnings out.
+
+Per frame (DESIGN.md "Data flow per frame"): preprocess → detect → track (image space) →
+keypoints (one batch) → localisation with the current camera → ground filter per track →
+safety → messages. Keypoint observations of well-seen vehicles also go to the
+self-calibrator, which runs in a background thread (:class:`SelfCalWorker`) and hands a new
+camera version back when it is better supported than the last one.
+
+Before the first camera exists the pipeline still detects and tracks; its objects
+messages say ``"calibrated": false`` and carry image boxes instead of ground positions.
+A fixed camera from the configuration overrides self-calibration.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import queue
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from calibration.camera import Camera
+from calibration.errors import CalibrationError
+from calibration.geo import GeoReference
+from calibration.selfcal import SelfCalibrator, VehicleObservation
+from calibration.templates import TEMPLATES, VEHICLE_CLASSES, load_templates
+from rsu.config import RsuConfig
+from rsu.detections import CLASS_NAMES, Detections
+from rsu.localize import box_ground_points, localize
+from rsu.messages import (
+    CalibrationMessage,
+    Message,
+    ObjectsMessage,
+    Sequencer,
+    StatusMessage,
+    WarningsMessage,
+)
+from rsu.preprocess import ContrastEnhancer, Stabilizer, apply_transform
+from rsu.safety.engine import SafetyEngine
+from rsu.safety.state import ROAD_USER_CLASSES, RoadUsers
+from rsu.sources import Frame
+from rsu.track import ByteTracker, GroundState, create_motion_filter
+
+log = logging.getLogger(__name__)
+
+#: Classes that get keypoints and a template fit (the detectors' generic "vehicle" too).
+KEYPOINT_CLASSES = frozenset(VEHICLE_CLASSES) | {"vehicle"}
+#: Footprint (length, width, height) of classes without a template, m.
+_DEFAULT_DIMS = {
+    "pedestrian": (0.5, 0.5, 1.7),
+    "bicycle": (1.8, 0.6, 1.7),
+    "motorcycle": (2.1, 0.8, 1.4),
+}
+_FILTERS = {"cv": "kalman-cv", "ca": "kalman-ca", "baseline": "seed003"}
+#: A track's class is the keypoint network's vote once it is this sure on average.
+_CLASS_VOTE_MIN = 0.5
+
+
+class CameraState:
+    """The current camera, its version and where it came from (thread-safe)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self.camera: Camera | None = None
+        self.version = 0
+        self.source = "none"
+        self.info: dict[str, Any] = {}
+
+    def set(self, camera: Camera, version: int, source: str, info: dict[str, Any]) -> None:
+        with self._lock:
+            self.camera, self.version, self.source, self.info = camera, version, source, info
+
+    def get(self) -> tuple[Camera | None, int]:
+        with self._lock:
+            return self.camera, self.version
+
+    @property
+    def calibrated(self) -> bool:
+        return self.camera is not None
+
+
+class SelfCalWorker:
+    """Feeds observations to a :class:`SelfCalibrator` and refines off the hot path.
+
+    ``on_version(estimate)`` is called from the worker thread with each newly published
+    estimate. The queue is bounded: when full, observations are dropped and counted
+    (the calibrator needs many vehicles, not every frame of each).
+    """
+
+    def __init__(
+        self,
+        calibrator: SelfCalibrator,
+        on_version: Callable[[Any], None],
+        *,
+        refine_every_s: float = 2.0,
+        maxsize: int = 2000,
+    ) -> None:
+        self.calibrator = calibrator
+        self._on_version = on_version
+        self._refine_every = refine_every_s
+        self._q: queue.Queue[VehicleObservation | None] = queue.Queue(maxsize)
+        self.dropped = 0
+        self.refinements = 0
+        self.errors = 0
+        self._idle = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="selfcal", daemon=True)
+        self._thread.start()
+
+    def submit(self, obs: VehicleObservation) -> None:
+        try:
+            self._q.put_nowait(obs)
+            self._idle.clear()
+        except queue.Full:
+            self.dropped += 1
+
+    def _refine(self) -> None:
+        before = self.calibrator.version
+        try:
+            self.calibrator.refine()
+        except (CalibrationError, np.linalg.LinAlgError, ValueError) as exc:
+            self.errors += 1
+            log.warning("self-calibration refinement failed: %s", exc)
+            return
+        self.refinements += 1
+        if self.calibrator.version != before and self.calibrator.published is not None:
+            self._on_version(self.calibrator.published)
+
+    def _run(self) -> None:
+        next_refine = time.monotonic() + self._refine_every
+        while True:
+            timeout = max(0.0, next_refine - time.monotonic())
+            try:
+                obs = self._q.get(timeout=timeout)
+            except queue.Empty:
+                obs = False  # type: ignore[assignment]
+            if obs is None:
+                return
+            if obs is not False:
+                try:
+                    self.calibrator.update(obs)
+                except CalibrationError as exc:
+                    self.errors += 1
+                    log.debug("observation rejected: %s", exc)
+            if time.monotonic() >= next_refine:
+                if self.calibrator.pending:
+                    self._refine()
+                next_refine = time.monotonic() + self._refine_every
+            if self._q.empty():
+                self._idle.set()
+
+    def drain(self, timeout: float = 30.0) -> None:
+        """Wait until every submitted observation was taken, then refine once (tests,
+        the end of a file source)."""
+        end = time.monotonic() + timeout
+        while not self._q.empty() and time.monotonic() < end:
+            time.sleep(0.01)
+        self._idle.wait(max(0.0, end - time.monotonic()))
+        if self.calibrator.pending:
+            self._refine()
+
+    def close(self) -> None:
+        self._q.put(None)
+        self._thread.join(5.0)
+
+
+@dataclass
+class TrackInfo:
+    """What the pipeline remembers of one image-space track."""
+
+    motion: Any
+    first_t: float
+    last_t: float
+    class_votes: dict[str, float] = field(default_factory=dict)
+    n_votes: int = 0
+    last_obs_t: float = -math.inf
+    state: GroundState | None = None
+    dims: tuple[float, float, float] | None = None
+    scale: float = 1.0
+
+    def vote(self, cls: str, score: float) -> None:
+        self.class_votes[cls] = self.class_votes.get(cls, 0.0) + score
+        self.n_votes += 1
+
+    def voted_class(self) -> str | None:
+        if not self.class_votes:
+            return None
+        cls, total = max(self.class_votes.items(), key=lambda kv: kv[1])
+        return cls if total / max(self.n_votes, 1) >= _CLASS_VOTE_MIN else None
+
+
+@dataclass
+class FrameResult:
+    """Everything the pipeline produced for one frame."""
+
+    frame: Frame
+    detections: Detections
+    keypoints: Any
+    classes: list[str]
+    ground_xy: np.ndarray  # (N, 2) m, NaN where not localised
+    states: list[GroundState | None]
+    objects: ObjectsMessage
+    warnings: WarningsMessage | None
+    timings_ms: dict[str, float]
+    messages: list[Message]
+
+
+def _bearing_deg(geo: GeoReference | None, heading_rad: float, xy: np.ndarray) -> float:
+    """Heading as a compass bearing (clockwise from north) in [0, 360)."""
+    if geo is not None:
+        b = float(np.asarray(geo.heading_to_bearing(np.array([heading_rad]),
+                                                    xy.reshape(1, 2))).reshape(-1)[0])
+    else:  # scene frame: +y along the optical axis, treat it as north
+        b = math.degrees(math.pi / 2 - heading_rad)
+    return b % 360.0
+
+
+class EdgePipeline:
+    """The per-frame edge processing, with the state it keeps across frames.
+
+    Args:
+        config: the validated configuration.
+        detector: a :class:`rsu.detect.base.Detector` (built from the config if None).
+        keypoints: a :class:`keypoints.infer.KeypointPredictor`, None to build one from the
+            config, or False to run without keypoints.
+        image_size: (W, H) of the source, needed by the self-calibrator.
+        initial_camera: a camera to start from (e.g. persisted by an earlier run).
+        on_camera: called with each new calibration message (persistence).
+    """
+
+    def __init__(
+        self,
+        config: RsuConfig,
+        *,
+        image_size: tuple[int, int],
+        detector: Any = None,
+        keypoints: Any = None,
+        initial_camera: tuple[Camera, int, dict[str, Any]] | None = None,
+        on_camera: Callable[[CalibrationMessage], None] | None = None,
+    ) -> None:
+        self.config = config
+        self.image_size = (int(image_size[0]), int(image_size[1]))
+        self.sequencer = Sequencer()
+        self._on_camera = on_camera
+        self._pending: list[Message] = []
+        self._pending_lock = threading.Lock()
+        c = config
+        if detector is None:
+            from rsu.detect import create_detector
+
+            opts: dict[str, Any] = {}
+            if c.detector.conf_threshold is not None:
+                opts["conf_threshold"] = c.detector.conf_threshold
+            detector = create_detector(c.detector.spec, motion_gate=c.detector.motion_gate,
+                                       roi_mask=self._roi_mask(), **opts)
+        self.detector = detector
+        if keypoints is None and c.keypoints.enabled:
+            from keypoints.infer import KeypointPredictor
+
+            keypoints = KeypointPredictor(c.keypoints.model)
+        self.keypoints = keypoints or None
+        self.enhancer = ContrastEnhancer(c.preprocess.clahe,
+                                         dark_threshold=c.preprocess.dark_luminance)
+        self.stabilizer = Stabilizer() if c.preprocess.stabilize else None
+        self.tracker = ByteTracker()
+        self.tracks: dict[int, TrackInfo] = {}
+        self.templates = (
+            load_templates(c.calibration.template) if c.calibration.template else TEMPLATES
+        )
+        self.camera = CameraState()
+        self.geo = (
+            GeoReference.from_camera_position(c.geo.lat, c.geo.lon, c.geo.azimuth_deg,
+                                              c.geo.alt_m)
+            if c.geo.lat is not None and c.geo.lon is not None else None
+        )
+        self.safety = SafetyEngine(
+            c.safety, geo=(lambda xy: self.geo.to_latlon(xy)) if self.geo else None
+        )
+        self.selfcal: SelfCalWorker | None = None
+        if c.calibration.mode == "fixed":
+            fc = c.calibration.fixed
+            assert fc is not None  # validated by the config
+            cam = Camera.from_pose(
+                fc.f_px, fc.height_m, math.radians(fc.tilt_deg), math.radians(fc.roll_deg),
+                cx=fc.cx if fc.cx is not None else self.image_size[0] / 2,
+                cy=fc.cy if fc.cy is not None else self.image_size[1] / 2,
+                k1=fc.k1, image_size=self.image_size,
+            )
+            self.camera.set(cam, 1, "fixed", {"f_px": fc.f_px, "camera_height_m": fc.height_m,
+                                              "tilt_deg": fc.tilt_deg, "roll_deg": fc.roll_deg})
+        else:
+            if initial_camera is not None:
+                cam, version, info = initial_camera
+                self.camera.set(cam, version, "persisted", info)
+            self.selfcal = SelfCalWorker(
+                SelfCalibrator(self.image_size, templates=dict(self.templates)),
+                self._on_selfcal_version,
+                refine_every_s=c.calibration.refine_every_s,
+            )
+        self.frames = 0
+        self.stage_ms: dict[str, float] = {}
+
+    # --- calibration --------------------------------------------------------------------
+    def _roi_mask(self) -> np.ndarray | None:
+        poly = self.config.detector.roi_polygon
+        if not poly:
+            return None
+        import cv2
+
+        mask = np.zeros((self.image_size[1], self.image_size[0]), np.uint8)
+        cv2.fillPoly(mask, [np.round(np.asarray(poly)).astype(np.int32)], 255)
+        return mask
+
+    def _on_selfcal_version(self, est: Any) -> None:
+        _, current_version = self.camera.get()
+        persisted_n = self.camera.info.get("n_vehicles", 0) if self.camera.source == "persisted" \
+            else 0
+        if est.n_vehicles < persisted_n:
+            return  # a restart: keep the better-supported persisted camera until overtaken
+        version = max(current_version, 0) + 1
+        info = est.to_json()
+        info["history"] = list(self.selfcal.calibrator.history) if self.selfcal else []
+        self.camera.set(est.camera, version, "self", info)
+        msg = self._calibration_message(time.time())
+        with self._pending_lock:
+            self._pending.append(msg)
+        if self._on_camera is not None:
+            self._on_camera(msg)
+        log.info("camera version %d: f=%.1f px h=%.2f m tilt=%.2f° from %d vehicles",
+                 version, est.f, est.height, math.degrees(est.tilt), est.n_vehicles)
+
+    def _calibration_message(self, ts: float) -> CalibrationMessage:
+        cam, version = self.camera.get()
+        assert cam is not None
+        pose = cam.pose()
+        doc = {
+            "f_px": cam.f, "camera_height_m": pose.height,
+            "tilt_deg": math.degrees(pose.tilt), "roll_deg": math.degrees(pose.roll),
+            "R": cam.R.tolist(), "T": cam.T.tolist(),
+            "n_vehicles": 0, "n_observations": 0, "history": [],
+        }
+        doc.update({k: v for k, v in self.camera.info.items() if k in doc or k in (
+            "reprojection_rmse_px", "uncertainty", "cx", "cy", "k1")})
+        doc.update({"type": "calibration", "rsu_id": self.config.rsu_id,
+                    "seq": self.sequencer.next("calibration"), "ts": ts,
+                    "calib_version": version, "source": self.camera.source})
+        return CalibrationMessage.model_validate(json.loads(json.dumps(doc)))
+
+    # --- per frame ------------------------------------------------------------------------
+    def process(self, frame: Frame) -> FrameResult:
+        """Run every stage on ``frame``; returns the messages to publish."""
+        t_all = time.perf_counter()
+        timings: dict[str, float] = {}
+
+        def lap(name: str, t0: float) -> float:
+            now = time.perf_counter()
+            timings[name] = (now - t0) * 1e3
+            return now
+
+        t0 = time.perf_counter()
+        enhanced = self.enhancer.apply(frame.image)
+        image = enhanced.image
+        to_ref = None
+        if self.stabilizer is not None:
+            stab = self.stabilizer.register(image)
+            to_ref = stab.transform
+        t0 = lap("preprocess", t0)
+        dets = self.detector.detect(image)
+        t0 = lap("detect", t0)
+        tracked = self.tracker.update(dets)
+        t0 = lap("track", t0)
+
+        n = len(tracked)
+        names = [str(s) for s in tracked.class_name] if n else []
+        tids = tracked.tracker_id if n else np.zeros(0, int)
+        boxes = np.asarray(tracked.xyxy, np.float64).reshape(-1, 4)
+        is_kp = np.array([c in KEYPOINT_CLASSES for c in names], bool)
+        kp_xy = np.full((n, 12, 2), np.nan)
+        kp_score = np.zeros((n, 12))
+        kps = None
+        if self.keypoints is not None and np.any(is_kp):
+            bw = boxes[:, 2] - boxes[:, 0]
+            bh = boxes[:, 3] - boxes[:, 1]
+            big = is_kp & (np.maximum(bw, bh) >= self.config.keypoints.min_box_px)
+            if np.any(big):
+                kps = self.keypoints.predict(image, boxes[big])
+                kp_xy[big] = kps.xy
+                kp_score[big] = kps.score
+                for row, k in zip(np.flatnonzero(big), range(len(kps)), strict=True):
+                    info = self._track(int(tids[row]), frame.ts)
+                    info.vote(VEHICLE_CLASSES[int(kps.class_id[k])], float(kps.class_score[k]))
+        t0 = lap("keypoints", t0)
+        if to_ref is not None and n:
+            boxes = np.column_stack([apply_transform(boxes[:, :2], to_ref),
+                                     apply_transform(boxes[:, 2:], to_ref)])
+            ok = np.isfinite(kp_xy[..., 0])
+            flat = kp_xy.reshape(-1, 2).copy()
+            flat[ok.reshape(-1)] = apply_transform(flat[ok.reshape(-1)], to_ref)
+            kp_xy = flat.reshape(n, 12, 2)
+
+        classes = []
+        for i in range(n):
+            info = self._track(int(tids[i]), frame.ts)
+            voted = info.voted_class() if is_kp[i] else None
+            # A detector that only says "vehicle" (motion) or "car" (COCO) learns the finer
+            # class from the keypoint network; bus/truck from COCO detectors stand.
+            if voted is not None and names[i] in ("vehicle", "car"):
+                classes.append(voted)
+            elif names[i] == "vehicle":
+                classes.append("car")
+            else:
+                classes.append(names[i])
+
+        self._feed_selfcal(frame.ts, tids, classes, kp_xy, kp_score, is_kp)
+        t0 = lap("selfcal_feed", t0)
+
+        camera, version = self.camera.get()
+        ground = np.full((n, 2), np.nan)
+        pos_std = np.full(n, np.nan)
+        if camera is not None and n:
+            prior = np.array([
+                self.tracks[int(tids[i])].state.heading_rad
+                if self.tracks[int(tids[i])].state is not None
+                and self.tracks[int(tids[i])].state.speed_mps > 2.0 else np.nan
+                for i in range(n)
+            ])
+            veh = np.flatnonzero(is_kp)
+            if len(veh):
+                loc = localize(camera, kp_xy[veh], kp_score[veh],
+                               [classes[i] if classes[i] in self.templates else "car"
+                                for i in veh], boxes[veh], heading_prior=prior[veh],
+                               templates=dict(self.templates))
+                ground[veh] = loc.xy
+                pos_std[veh] = loc.pos_std
+                for k, i in enumerate(veh):
+                    info = self.tracks[int(tids[i])]
+                    t = self.templates.get(classes[i]) or self.templates["car"]
+                    s = float(np.clip(loc.scale[k], 0.8, 1.25)) if loc.from_keypoints[k] else 1.0
+                    info.scale = 0.9 * info.scale + 0.1 * s
+                    info.dims = (t.length_m * info.scale, t.width_m * info.scale,
+                                 t.height_m * info.scale)
+            other = np.flatnonzero(~is_kp)
+            if len(other):
+                ground[other] = box_ground_points(camera, boxes[other])
+                pos_std[other] = 0.5
+        t0 = lap("localize", t0)
+
+        states: list[GroundState | None] = []
+        for i in range(n):
+            info = self.tracks[int(tids[i])]
+            if np.all(np.isfinite(ground[i])):
+                try:
+                    info.state = info.motion.update(frame.ts, ground[i], float(pos_std[i]))
+                except Exception as exc:  # a filter must never take the frame down
+                    log.warning("ground filter of track %d failed: %s", tids[i], exc)
+            states.append(info.state if np.all(np.isfinite(ground[i])) else None)
+        t0 = lap("filter", t0)
+
+        warnings_msg = None
+        warn_list = []
+        if camera is not None:
+            users = self._road_users(tids, classes, states)
+            if len(users):
+                warn_list = self.safety.step(users, frame.ts)
+        t0 = lap("safety", t0)
+
+        objects = self._objects_message(frame, tids, classes, tracked, boxes, states,
+                                        pos_std, camera is not None, version)
+        messages: list[Message] = [objects]
+        if warn_list:
+            warnings_msg = WarningsMessage.model_validate({
+                "type": "warnings", "rsu_id": self.config.rsu_id,
+                "seq": self.sequencer.next("warnings"), "ts": frame.ts,
+                "warnings": [self._warning_record(w) for w in warn_list],
+            })
+            messages.append(warnings_msg)
+        with self._pending_lock:
+            messages = self._pending + messages
+            self._pending = []
+        self._expire_tracks(frame.ts)
+        lap("messages", t0)
+        timings["total"] = (time.perf_counter() - t_all) * 1e3
+        for k, v in timings.items():
+            self.stage_ms[k] = 0.9 * self.stage_ms.get(k, v) + 0.1 * v
+        self.frames += 1
+        return FrameResult(frame, tracked, kps, classes, ground, states, objects,
+                           warnings_msg, timings, messages)
+
+    # --- helpers --------------------------------------------------------------------------
+    def _track(self, tid: int, t: float) -> TrackInfo:
+        info = self.tracks.get(tid)
+        if info is None:
+            info = TrackInfo(create_motion_filter(_FILTERS.get(self.config.tracking.ground_model,
+                                                               self.config.tracking.ground_model)),
+                             first_t=t, last_t=t)
+            self.tracks[tid] = info
+        info.last_t = t
+        return info
+
+    def _expire_tracks(self, t: float) -> None:
+        ttl = self.config.tracking.max_age_s
+        for tid in [k for k, v in self.tracks.items() if t - v.last_t > ttl]:
+            del self.tracks[tid]
+
+    def _feed_selfcal(self, ts: float, tids: np.ndarray, classes: list[str], kp_xy: np.ndarray,
+                      kp_score: np.ndarray, is_kp: np.ndarray) -> None:
+        if self.selfcal is None:
+            return
+        cfg = self.config.calibration
+        for i in np.flatnonzero(is_kp):
+            info = self.tracks[int(tids[i])]
+            if ts - info.last_obs_t < cfg.observe_every_s or classes[i] not in self.templates:
+                continue
+            score = np.where(np.isfinite(kp_xy[i, :, 0]), kp_score[i], 0.0)
+            score = np.where(score >= 0.5, score, 0.0)
+            if np.count_nonzero(score) < cfg.min_keypoints:
+                continue
+            uv = np.nan_to_num(kp_xy[i])
+            self.selfcal.submit(VehicleObservation(ts, int(tids[i]), classes[i],
+                                                   np.column_stack([uv, score])))
+            info.last_obs_t = ts
+
+    def _road_users(self, tids: np.ndarray, classes: list[str],
+                    states: list[GroundState | None]) -> RoadUsers:
+        rows = [i for i, s in enumerate(states) if s is not None]
+        if not rows:
+            return RoadUsers.empty()
+        ids, cls, xy, v, a, hd, ln, wd = [], [], [], [], [], [], [], []
+        for i in rows:
+            s = states[i]
+            info = self.tracks[int(tids[i])]
+            c = classes[i] if classes[i] in ROAD_USER_CLASSES else "car"
+            dims = info.dims or _DEFAULT_DIMS.get(c) or (
+                TEMPLATES[c].length_m, TEMPLATES[c].width_m, TEMPLATES[c].height_m)
+            ids.append(int(tids[i]))
+            cls.append(c)
+            xy.append((s.x, s.y))
+            v.append((s.vx, s.vy))
+            a.append((s.ax, s.ay) if np.isfinite(s.ax) and np.isfinite(s.ay) else (0.0, 0.0))
+            hd.append(s.heading_rad if np.isfinite(s.heading_rad) else 0.0)
+            ln.append(dims[0])
+            wd.append(dims[1])
+        return RoadUsers(np.array(ids), np.array(cls), np.array(xy), np.array(v), np.array(a),
+                         np.array(hd), np.array(ln), np.array(wd))
+
+    def _warning_record(self, w: Any) -> dict[str, Any]:
+        d = w.to_dict(extras=False)
+        return {k: d.get(k) for k in ("kind", "severity", "objects", "ttc_s", "pet_s", "lat",
+                                      "lon", "valid_until")}
+
+    def _objects_message(self, frame: Frame, tids: np.ndarray, classes: list[str],
+                         tracked: Detections, boxes: np.ndarray,
+                         states: list[GroundState | None], pos_std: np.ndarray,
+                         calibrated: bool, version: int) -> ObjectsMessage:
+        objs = []
+        conf = np.asarray(tracked.confidence) if len(tracked) else np.zeros(0)
+        for i in range(len(tids)):
+            s = states[i]
+            rec: dict[str, Any] = {"id": int(tids[i]), "class": classes[i],
+                                   "conf": float(np.clip(conf[i], 0, 1)),
+                                   "box_px": [float(v) for v in boxes[i]]}
+            if s is not None:
+                xy = np.array([s.x, s.y])
+                rec.update({"x_m": float(s.x), "y_m": float(s.y),
+                            "speed_mps": float(min(s.speed_mps, 200.0)),
+                            "pos_std_m": float(min(max(s.pos_std_m, float(pos_std[i])), 1e4))})
+                if np.isfinite(s.accel_mps2):
+                    rec["accel_mps2"] = float(np.clip(s.accel_mps2, -100, 100))
+                if s.speed_mps > 0.5 and np.isfinite(s.heading_rad):
+                    rec["heading_deg"] = _bearing_deg(self.geo, s.heading_rad, xy)
+                if self.geo is not None:
+                    lat, lon = np.asarray(self.geo.to_latlon(xy.reshape(1, 2)))[0]
+                    rec.update({"lat": float(lat), "lon": float(lon)})
+                dims = self.tracks[int(tids[i])].dims or _DEFAULT_DIMS.get(classes[i])
+                if dims:
+                    rec.update({"length_m": float(dims[0]), "width_m": float(dims[1]),
+                                "height_m": float(dims[2])})
+            objs.append(rec)
+        return ObjectsMessage.model_validate({
+            "type": "objects", "rsu_id": self.config.rsu_id,
+            "seq": self.sequencer.next("objects"), "ts": frame.ts, "frame": frame.index,
+            "calib_version": version if calibrated else None,
+            "calibrated": calibrated, "objects": objs,
+        })
+
+    def status_message(self, ts: float, **extra: Any) -> StatusMessage:
+        """A ``status`` message: calibration state, fps, per-stage times, plus ``extra``."""
+        cam, version = self.camera.get()
+        doc = {"type": "status", "rsu_id": self.config.rsu_id,
+               "seq": self.sequencer.next("status"), "ts": ts,
+               "calibrated": cam is not None, "calib_version": version,
+               "calibration_source": self.camera.source, "frames": self.frames,
+               "stage_ms": {k: round(v, 3) for k, v in self.stage_ms.items()},
+               "tracks": len(self.tracks)}
+        if self.selfcal is not None:
+            doc["selfcal"] = {"vehicles": self.selfcal.calibrator.n_vehicles,
+                              "dropped": self.selfcal.dropped,
+                              "refinements": self.selfcal.refinements}
+        doc.update(extra)
+        return StatusMessage.model_validate(doc)
+
+    def calibration_message(self, ts: float) -> CalibrationMessage | None:
+        """The current camera as a calibration message (None before the first)."""
+        return self._calibration_message(ts) if self.camera.calibrated else None
+
+    def close(self) -> None:
+        if self.selfcal is not None:
+            self.selfcal.close()
+
+
+__all__ = ["CLASS_NAMES", "CameraState", "EdgePipeline", "FrameResult", "SelfCalWorker"]

@@ -1,0 +1,342 @@
+"""The edge service: a source, the pipeline, publishing, storage and back-haul wired up.
+
+:class:`EdgeService` is what ``rsu run`` and ``rsu demo`` drive. It owns every resource
+(use it as a context manager); :meth:`run` processes frames until the source ends (a file,
+a finite simulation), ``max_frames`` is reached or :meth:`stop` is called.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, TextIO
+
+import numpy as np
+
+from calibration.camera import Camera
+from rsu.backhaul import HttpBackhaul
+from rsu.config import RsuConfig
+from rsu.errors import ConfigError, SourceError
+from rsu.messages import CalibrationMessage, Message
+from rsu.metrics import MetricsRegistry, MetricsServer
+from rsu.pipeline import EdgePipeline, FrameResult
+from rsu.sources import Frame, SourceEvent, VideoSource, open_source
+from rsu.store import EdgeStore
+from rsu.transports import (
+    Publisher,
+    PublishQueue,
+    Signer,
+    UdpPublisher,
+    ZenohPublisher,
+    zenoh_config,
+)
+
+log = logging.getLogger(__name__)
+
+STATUS_EVERY_S = 5.0
+_CAL_KEY = "calibration"
+
+
+def read_key(path: str) -> bytes:
+    """An HMAC key file: hex text (64+ hex digits) or raw bytes; at least 16 bytes."""
+    p = Path(path)
+    try:
+        raw = p.read_bytes()
+    except OSError as exc:
+        raise ConfigError(f"security.key_file: cannot read {p}: {exc}") from None
+    text = raw.strip()
+    try:
+        key = bytes.fromhex(text.decode()) if text else b""
+    except (UnicodeDecodeError, ValueError):
+        key = raw
+    if len(key) < 16:
+        raise ConfigError(f"security.key_file: {p} holds {len(key)} bytes; need at least 16")
+    return key
+
+
+class OutputWriter:
+    """``--out DIR``: objects.jsonl, warnings.jsonl and the latest calibration.json."""
+
+    def __init__(self, out: str | Path) -> None:
+        self.dir = Path(out)
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self._files: dict[str, TextIO] = {
+            "objects": (self.dir / "objects.jsonl").open("a"),
+            "warnings": (self.dir / "warnings.jsonl").open("a"),
+        }
+
+    def write(self, msg: Message) -> None:
+        f = self._files.get(msg.type)
+        if f is not None:
+            f.write(msg.model_dump_json(by_alias=True, exclude_none=True) + "\n")
+        elif msg.type == "calibration":
+            tmp = self.dir / "calibration.json.tmp"
+            tmp.write_text(msg.model_dump_json(by_alias=True, indent=2))
+            tmp.replace(self.dir / "calibration.json")
+
+    def close(self) -> None:
+        for f in self._files.values():
+            f.close()
+
+
+def _persisted_camera(store: EdgeStore) -> tuple[Camera, int, dict[str, Any]] | None:
+    raw = store.get_value(_CAL_KEY)
+    if raw is None:
+        return None
+    try:
+        doc = json.loads(raw)
+        cam = Camera.from_dict(doc["camera"])
+        return cam, int(doc["calib_version"]), dict(doc.get("info", {}))
+    except (ValueError, KeyError, TypeError) as exc:
+        log.warning("ignoring unreadable persisted calibration: %s", exc)
+        return None
+
+
+class EdgeService:
+    """Everything ``rsu run`` does, as an object.
+
+    Args:
+        config: validated configuration.
+        source: an open source (built from ``config.source`` when None).
+        out: ``--out DIR`` (optional).
+        detector, keypoints: passed to :class:`EdgePipeline` (tests inject their own).
+        extra_publishers: more publishers (tests, the demo's in-process receiver).
+        on_result: called with every :class:`FrameResult` (the demo scores them).
+    """
+
+    def __init__(
+        self,
+        config: RsuConfig,
+        *,
+        source: VideoSource | None = None,
+        out: str | Path | None = None,
+        detector: Any = None,
+        keypoints: Any = None,
+        extra_publishers: list[Publisher] | None = None,
+        on_result: Callable[[FrameResult], None] | None = None,
+        annotate: str | Path | None = None,
+    ) -> None:
+        self.config = config
+        self.events: list[SourceEvent] = []
+        self._event_lock = threading.Lock()
+        c = config
+        self.source = source or open_source(c.source.uri, on_event=self._on_source_event,
+                                            sim_seed=c.source.sim_seed)
+        if source is not None and getattr(source, "_on_event", None) is None:
+            source._on_event = self._on_source_event
+        self._detector = detector
+        self._keypoints = keypoints
+        self.on_result = on_result
+        self.out = OutputWriter(out) if out else None
+        store_path = Path(c.storage.path)
+        if out and c.storage.path == "rsu-data/edge.db":
+            store_path = Path(out) / "edge.db"
+        self.store = EdgeStore(store_path, retention_s=c.storage.retention_h * 3600,
+                               max_bytes=int(c.storage.max_mb * 1024 * 1024))
+        key = read_key(c.security.key_file) if c.security.key_file else None
+        self.signer = Signer(fmt=c.message_format, key=key, key_id=c.security.key_id or c.rsu_id)
+        pubs: list[Publisher] = list(extra_publishers or [])
+        if c.udp.targets:
+            pubs.append(UdpPublisher([(t.host, t.port) for t in c.udp.targets],
+                                     signer=self.signer, mtu=c.udp.mtu,
+                                     multicast_ttl=c.udp.multicast_ttl))
+        self.zenoh: ZenohPublisher | None = None
+        if c.zenoh.enabled:
+            zc = zenoh_config(c.zenoh.mode, c.zenoh.connect, c.zenoh.listen,
+                              c.zenoh.multicast_scouting, c.zenoh.config_file)
+            self.zenoh = ZenohPublisher(c.rsu_id, zc, signer=self.signer, latest=self._latest)
+            pubs.append(self.zenoh)
+        self.queue = PublishQueue(pubs)
+        self.backhaul = (
+            HttpBackhaul(self.store, c.backhaul.url, rsu_id=c.rsu_id, token=c.backhaul.token,
+                         batch=c.backhaul.batch, retry_s=c.backhaul.retry_s).start()
+            if c.backhaul.url else None
+        )
+        self.pipeline: EdgePipeline | None = None
+        self._latest_objects = None
+        self._latest_warnings = None
+        self._stop = threading.Event()
+        self._annotate_path = annotate
+        self._annotator: Any = None
+        self.frames = 0
+        self.latency_ms: list[float] = []
+        self.beyond_inference_ms: list[float] = []
+        self.metrics = MetricsRegistry()
+        self.metrics_server: MetricsServer | None = None
+        if c.metrics.port is not None:
+            self.metrics_server = MetricsServer(self.metrics, c.metrics.host, c.metrics.port)
+        self._wall0 = time.monotonic()
+        self._register_metrics()
+
+    # --- wiring -------------------------------------------------------------------------
+    def _latest(self) -> tuple[Any, Any]:
+        return self._latest_objects, self._latest_warnings
+
+    def _on_source_event(self, ev: SourceEvent) -> None:
+        with self._event_lock:
+            self.events.append(ev)
+        if self.pipeline is not None and ev.kind in ("camera_down", "camera_up"):
+            self._publish(self.pipeline.status_message(ev.ts, camera=ev.kind, detail=ev.detail))
+
+    def _on_camera(self, msg: CalibrationMessage) -> None:
+        cam, version = self.pipeline.camera.get() if self.pipeline else (None, 0)
+        if cam is None:
+            return
+        doc = {"camera": cam.to_dict(), "calib_version": version,
+               "info": dict(self.pipeline.camera.info)}
+        self.store.set_value(_CAL_KEY, json.dumps(doc).encode())
+
+    def _register_metrics(self) -> None:
+        m = self.metrics
+        m.gauge("frames_total", "Frames processed.", lambda: self.frames)
+        m.gauge("fps", "Frames per second since start.",
+                lambda: self.frames / max(time.monotonic() - self._wall0, 1e-9))
+        m.gauge("stage_ms", "Smoothed per-stage processing time, ms.",
+                lambda: dict(self.pipeline.stage_ms) if self.pipeline else {}, label="stage")
+        m.gauge("tracks", "Tracks alive.", lambda: len(self.pipeline.tracks) if self.pipeline
+                else 0)
+        m.gauge("calibrated", "1 when a camera is known.",
+                lambda: float(bool(self.pipeline and self.pipeline.camera.calibrated)))
+        m.gauge("calib_version", "Current camera version.",
+                lambda: self.pipeline.camera.version if self.pipeline else 0)
+        m.gauge("publish_queue_depth", "Messages waiting for the publishers.",
+                lambda: self.queue.depth)
+        m.gauge("publish_dropped_total", "Messages dropped by a full publish queue.",
+                lambda: self.queue.stats.dropped)
+        m.gauge("store_pending", "Messages not yet acknowledged by the server.",
+                self.store.pending_count)
+        m.gauge("store_write_errors_total", "Edge store writes that failed.",
+                lambda: self.store.stats.write_errors)
+        m.gauge("source_bad_frames_total", "Frames dropped as unusable.",
+                lambda: self.source.stats.bad_frames)
+
+        def health() -> tuple[bool, dict[str, object]]:
+            down = self.source.stats.down_since is not None
+            return (not down, {"camera_down": down, "frames": self.frames,
+                               "calibrated": bool(self.pipeline and
+                                                  self.pipeline.camera.calibrated)})
+
+        m.health = health
+
+    def _publish(self, msg: Message) -> None:
+        self.queue.put(msg)
+        # Stored as sent (signed when a key is set) so the back-haul forwards it verbatim.
+        self.store.put(msg.type, self.signer.payload(msg), msg.ts)
+        if self.out is not None:
+            self.out.write(msg)
+        if self.backhaul is not None:
+            self.backhaul.notify()
+
+    # --- running ------------------------------------------------------------------------
+    def _make_pipeline(self, first: Frame) -> EdgePipeline:
+        h, w = first.image.shape[:2]
+        return EdgePipeline(
+            self.config, image_size=(w, h), detector=self._detector, keypoints=self._keypoints,
+            initial_camera=_persisted_camera(self.store), on_camera=self._on_camera,
+        )
+
+    def stop(self) -> None:
+        self._stop.set()
+        self.source.close()
+
+    def run(self, max_frames: int | None = None) -> int:
+        """Process frames; returns the number processed."""
+        next_status = 0.0
+        next_snapshot = 0.0
+        snap_every = self.config.storage.snapshot_every_s
+        for frame in self.source:
+            if self._stop.is_set():
+                break
+            if self.pipeline is None:
+                self.pipeline = self._make_pipeline(frame)
+                cal = self.pipeline.calibration_message(frame.ts)
+                if cal is not None:
+                    self._publish(cal)
+            t_in = time.perf_counter()
+            result = self.pipeline.process(frame)
+            for msg in result.messages:
+                if msg.type == "objects":
+                    self._latest_objects = msg
+                elif msg.type == "warnings":
+                    self._latest_warnings = msg
+                self._publish(msg)
+            total = (time.perf_counter() - t_in) * 1e3
+            self.latency_ms.append(total)
+            infer = result.timings_ms.get("detect", 0.0) + result.timings_ms.get("keypoints", 0.0)
+            self.beyond_inference_ms.append(total - infer)
+            if frame.ts >= next_status:
+                self._publish(self.pipeline.status_message(frame.ts, camera="up"))
+                next_status = frame.ts + STATUS_EVERY_S
+            if snap_every > 0 and frame.ts >= next_snapshot:
+                import cv2
+
+                ok, jpg = cv2.imencode(".jpg", frame.image, [cv2.IMWRITE_JPEG_QUALITY, 80])
+                if ok:
+                    self.store.put_snapshot(jpg.tobytes(), frame.ts)
+                next_snapshot = frame.ts + snap_every
+            if self._annotate_path is not None:
+                self._annotate(result)
+            if self.on_result is not None:
+                self.on_result(result)
+            self.frames += 1
+            if max_frames is not None and self.frames >= max_frames:
+                break
+        if self.frames == 0:
+            raise SourceError(f"{self.source.name}: no frames could be read")
+        self.finish()
+        return self.frames
+
+    def finish(self) -> None:
+        """End of input: let the self-calibrator catch up and publish the last camera."""
+        p = self.pipeline
+        if p is None:
+            return
+        if p.selfcal is not None:
+            before = p.camera.version
+            p.selfcal.drain()
+            if p.camera.version != before:
+                with p._pending_lock:
+                    pending, p._pending = p._pending, []
+                for msg in pending:
+                    self._publish(msg)
+        cal = p.calibration_message(time.time())
+        if cal is not None and self.out is not None:
+            self.out.write(cal)
+
+    def _annotate(self, result: FrameResult) -> None:
+        from rsu.annotate import Annotator
+
+        if self._annotator is None:
+            h, w = result.frame.image.shape[:2]
+            self._annotator = Annotator(self._annotate_path, (w, h),
+                                        fps=getattr(self.source, "fps", 25.0))
+        self._annotator.write(result)
+
+    def close(self) -> None:
+        self.queue.close()
+        if self.backhaul is not None:
+            self.backhaul.flush(5.0)
+            self.backhaul.close()
+        if self.pipeline is not None:
+            self.pipeline.close()
+        if self._annotator is not None:
+            self._annotator.close()
+        if self.metrics_server is not None:
+            self.metrics_server.close()
+        if self.out is not None:
+            self.out.close()
+        self.store.close()
+
+    def __enter__(self) -> EdgeService:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def latency_p99_ms(self) -> float:
+        return float(np.percentile(self.latency_ms, 99)) if self.latency_ms else math.nan
