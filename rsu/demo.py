@@ -70,7 +70,6 @@ def run_demo(
     t_start = time.monotonic()
     source = SimSource(scenario, seed=seed, duration_s=duration_s, realtime=realtime)
     with BackOffice(server_cfg) as office:
-        office.start()
         http_port = office.start_http()
         base = f"http://127.0.0.1:{http_port}"
         cfg: RsuConfig = validate_config({
@@ -105,11 +104,12 @@ def run_demo(
                      if svc.pipeline and svc.pipeline.selfcal else 0)
             latency = svc.latency_p99_ms()
             stage_ms = dict(svc.pipeline.stage_ms) if svc.pipeline else {}
+        span = (source.start_ts - 60.0, time.time() + 60.0)
         received = {
             "objects_sent": sent["objects"],
             "warnings_sent": sent["warnings"],
-            "objects_received": count_records(base, "objects", "demo-rsu"),
-            "warnings_received": count_records(base, "warnings", "demo-rsu"),
+            "objects_received": count_records(base, "objects", "demo-rsu", span[0], span[1]),
+            "warnings_received": count_records(base, "warnings", "demo-rsu", span[0], span[1]),
         }
         archive = _get(f"{base}/api/v1/archive?rsu_id=demo-rsu")
     summary = {
@@ -133,13 +133,14 @@ def run_demo(
     return summary
 
 
-def count_records(base: str, table: str, rsu_id: str) -> int:
+def count_records(base: str, table: str, rsu_id: str, start: float, end: float) -> int:
     """Rows of ``table`` (objects|warnings) the server holds for ``rsu_id``, paging the
     REST API (``X-Count`` / ``X-Next-Cursor``)."""
     total = 0
     cursor = None
     for _ in range(10_000):
-        url = f"{base}/api/v1/{table}?rsu_id={rsu_id}&start=0&limit=10000&format=csv"
+        url = (f"{base}/api/v1/{table}?rsu_id={rsu_id}&start={start:.3f}&end={end:.3f}"
+               "&limit=10000&format=csv")
         if cursor:
             url += f"&cursor={urllib.parse.quote(cursor)}"
         with urllib.request.urlopen(url, timeout=30) as resp:

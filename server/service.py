@@ -72,6 +72,9 @@ class BackOffice:
     # ---- lifecycle ------------------------------------------------------------------
 
     def start(self) -> BackOffice:
+        """Start the receivers and the archive ticker (idempotent)."""
+        if self._ticker is not None:
+            return self
         c = self.config
         if c.udp.enabled:
             self.udp = UdpReceiver(

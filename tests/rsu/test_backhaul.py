@@ -58,7 +58,6 @@ def test_nothing_lost_while_server_is_down(tmp_path) -> None:
         bh.send_pending()  # nobody listening
     assert store.pending_count() == 50 and bh.stats.failures == 1
     with office(tmp_path, port) as bo:
-        bo.start()
         bo.start_http()
         bh.start()
         # one message is resent on purpose: the server must drop it as a duplicate
