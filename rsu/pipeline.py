@@ -210,6 +210,13 @@ class FrameResult:
     messages: list[Message]
 
 
+def _touches_border(boxes: np.ndarray, size: tuple[int, int], margin: float = 2.0) -> np.ndarray:
+    """(N,) True where a box (N, 4) px reaches within ``margin`` px of the image border."""
+    w, h = size
+    return ((boxes[:, 0] <= margin) | (boxes[:, 1] <= margin) | (boxes[:, 2] >= w - margin)
+            | (boxes[:, 3] >= h - margin))
+
+
 def _bearing_deg(geo: GeoReference | None, heading_rad: float, xy: np.ndarray) -> float:
     """Heading as a compass bearing (clockwise from north) in [0, 360)."""
     if geo is not None:
@@ -437,6 +444,10 @@ class EdgePipeline:
                                templates=dict(self.templates))
                 ground[veh] = loc.xy
                 pos_std[veh] = loc.pos_std
+                # A box cut by the image border says nothing about where the vehicle
+                # touches the ground: without a keypoint fit, leave it unlocalised.
+                cut = _touches_border(boxes[veh], self.image_size) & ~loc.from_keypoints
+                ground[veh[cut]] = np.nan
                 for k, i in enumerate(veh):
                     info = self.tracks[int(tids[i])]
                     t = self.templates.get(classes[i]) or self.templates["car"]
@@ -444,7 +455,7 @@ class EdgePipeline:
                     info.scale = 0.9 * info.scale + 0.1 * s
                     info.dims = (t.length_m * info.scale, t.width_m * info.scale,
                                  t.height_m * info.scale)
-            other = np.flatnonzero(~is_kp)
+            other = np.flatnonzero(~is_kp & ~_touches_border(boxes, self.image_size))
             if len(other):
                 ground[other] = box_ground_points(camera, boxes[other])
                 pos_std[other] = 0.5

@@ -1,0 +1,155 @@
+"""The edge pipeline on simulated frames, with truth-fed detector and keypoints.
+
+The networks are replaced by stand-ins that return the simulator's boxes and keypoints
+(with pixel noise), so these tests check everything downstream of them — tracking,
+self-calibration, localisation, ground filters, safety and messages — against known
+answers. The networks' own accuracy is scored in their benchmarks and the demo.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from calibration.templates import VEHICLE_CLASSES
+from keypoints.result import Keypoints
+from rsu.config import validate_config
+from rsu.detections import Detections, box_iou, class_id
+from rsu.evaluate import Scorer, scene_xy
+from rsu.pipeline import EdgePipeline
+from rsu.sources import Frame
+
+TS0 = 1_797_000_000.0
+
+
+class TruthDetector:
+    """Returns the true boxes of the vehicles in view (set ``truth`` before each frame)."""
+
+    name = "truth"
+
+    def __init__(self) -> None:
+        self.truth = None
+
+    def detect(self, image):
+        users = [u for u in self.truth.users if u.box is not None]
+        if not users:
+            return Detections(np.zeros((0, 4)), np.zeros(0), np.zeros(0, int))
+        return Detections(np.array([u.box for u in users]), np.full(len(users), 0.9),
+                          np.array([class_id(u.cls) for u in users]))
+
+
+class TruthKeypoints:
+    """Returns the true keypoints (visible ones, with Gaussian noise) of the boxed users."""
+
+    def __init__(self, detector: TruthDetector, noise_px: float, seed: int = 0) -> None:
+        self.det = detector
+        self.noise = noise_px
+        self.rng = np.random.default_rng(seed)
+
+    def predict(self, image, boxes):
+        users = [u for u in self.det.truth.users if u.box is not None and u.keypoints is not None]
+        b = np.asarray(boxes, float).reshape(-1, 4)
+        iou = box_iou(b, np.array([u.box for u in users]))
+        xy, score, cls = [], [], []
+        for row in range(len(b)):
+            u = users[int(np.argmax(iou[row]))]
+            vis = np.asarray(u.visibility) == 2
+            xy.append(np.asarray(u.keypoints) + self.rng.normal(0, self.noise, (12, 2)))
+            score.append(np.where(vis, 0.95, 0.05))
+            cls.append(VEHICLE_CLASSES.index(u.cls) if u.cls in VEHICLE_CLASSES else 0)
+        n = len(b)
+        return Keypoints(np.array(xy, np.float32), np.array(score, np.float32),
+                         np.array(score) > 0.5, np.array(cls), np.ones(n, np.float32),
+                         b.astype(np.float32))
+
+
+def run_sim(scenario: str, config: dict, seconds: float, step: int, noise_px: float,
+            start: float = 15.0):
+    from rsu.sim.scenario import load_scenario
+    from rsu.sim.simulation import Simulation
+
+    sc = load_scenario(scenario)
+    sc = sc.model_copy(update={"duration": start + seconds})
+    sim = Simulation(sc, seed=0)
+    det = TruthDetector()
+    kp = TruthKeypoints(det, noise_px)
+    geo = {"lat": sc.camera.lat, "lon": sc.camera.lon, "azimuth_deg": sc.camera.azimuth_deg}
+    cfg = validate_config({"zenoh": {"enabled": False}, "geo": geo, **config}, "test")
+    pipe = EdgePipeline(cfg, image_size=sim.size, detector=det, keypoints=kp)
+    scorer = Scorer(sim.camera, conflicts=list(sim.conflicts))
+    results = []
+    times = sim.frame_times(seconds, start=start)[::step]
+    for k, t in enumerate(times):
+        img, truth = sim.render_at(float(t))
+        det.truth = truth
+        res = pipe.process(Frame(img, TS0 + float(t), k, truth))
+        scorer.add(res)
+        results.append(res)
+    return sim, pipe, scorer, results
+
+
+def fixed_camera(sim_camera) -> dict:
+    pose = sim_camera.pose()
+    return {"calibration": {"mode": "fixed", "fixed": {
+        "f_px": sim_camera.f, "height_m": pose.height, "tilt_deg": math.degrees(pose.tilt),
+        "roll_deg": math.degrees(pose.roll), "cx": sim_camera.cx, "cy": sim_camera.cy}}}
+
+
+@pytest.fixture(scope="module")
+def highway_fixed():
+    from rsu.sim.scenario import load_scenario
+
+    cam = load_scenario("highway").camera.camera()
+    return run_sim("highway", fixed_camera(cam), seconds=6.0, step=3, noise_px=1.0)
+
+
+def test_localisation_and_speed_with_known_camera(highway_fixed) -> None:
+    sim, _pipe, scorer, _results = highway_fixed
+    s = scorer.summary(sim.camera)
+    assert s["f_error_pct"] == pytest.approx(0.0, abs=1e-9)
+    assert s["position_samples"] > 100
+    # 1 px keypoint noise at 10-60 m: the template fit is good to a few decimetres.
+    assert s["position_rmse_m"] < 0.5, s
+    assert s["speed_samples"] > 50
+    assert s["speed_mae_kmh"] < 3.0, s
+
+
+def test_messages_are_contract_shaped(highway_fixed) -> None:
+    _, _, _, results = highway_fixed
+    last = results[-1].objects
+    assert last.calibrated is True and last.calib_version == 1
+    moving = [o for o in last.objects if o.speed_mps and o.speed_mps > 5]
+    assert moving, "no moving objects reported"
+    sim = highway_fixed[0]
+    users = results[-1].frame.truth.users
+    truth_xy = scene_xy(sim.camera, np.array([u.xy for u in users]))
+    for o in moving:
+        near = users[int(np.argmin(np.hypot(*(truth_xy - [o.x_m, o.y_m]).T)))]
+        # heading as a compass bearing, as the simulator's truth states it
+        diff = (o.heading_deg - near.heading_deg + 180.0) % 360.0 - 180.0
+        assert abs(diff) < 5.0, (o, near.heading_deg)
+        assert o.x_m is not None and o.heading_deg is not None
+        assert 0.0 <= o.heading_deg < 360.0
+        assert o.length_m and 3.0 < o.length_m < 15.0
+        assert o.lat is not None  # the configured pole position gives a geo-reference
+    seqs = [r.objects.seq for r in results]
+    assert seqs == list(range(len(results)))
+
+
+@pytest.mark.slow
+def test_self_calibration_from_zero_on_simulated_traffic() -> None:
+    _sim, pipe, scorer, results = run_sim(
+        "highway", {"calibration": {"refine_every_s": 0.5, "observe_every_s": 0.3}},
+        seconds=30.0, step=3, noise_px=1.5)
+    assert not results[0].objects.calibrated  # nothing known at the start
+    pipe.selfcal.drain(60.0)
+    cam = pipe.camera.get()[0]
+    assert cam is not None, "no camera after 30 s of traffic"
+    err = scorer.calibration_errors(cam)
+    # The issue's demo goal is 2 % after 60 s; 30 s of one highway gets within 3 %.
+    assert abs(err["f_error_pct"]) < 3.0, err
+    assert abs(err["height_error_pct"]) < 3.0, err
+    assert abs(err["tilt_error_deg"]) < 0.5, err
+    pipe.close()
