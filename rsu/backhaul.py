@@ -175,7 +175,10 @@ class HttpBackhaul:
         finally:
             self.store.ack(acked)
         if self._images_path is not None and len(acked) < self.batch:
-            self.send_snapshots()  # messages first: they are what the archive is made of
+            # Messages first (they are what the archive is made of), then snapshots.
+            while self.send_snapshots() and not self._stop.is_set():
+                if self.store.pending_count():
+                    break
         return len(acked)
 
     def _run(self) -> None:
@@ -190,19 +193,28 @@ class HttpBackhaul:
                 self._wake.clear()
 
     def flush(self, timeout: float = 10.0) -> bool:
-        """Wait until the store has nothing pending (True) or ``timeout`` passes."""
+        """Wait until the store has no pending messages or snapshots (True) or ``timeout``
+        passes (False)."""
         end = time.monotonic() + timeout
+
+        def idle() -> bool:
+            if self.store.pending_count():
+                return False
+            return self._images_path is None or not self.store.pending_snapshots(1)
+
         while time.monotonic() < end:
-            if self.store.pending_count() == 0:
+            if idle():
                 return True
             self._wake.set()
             time.sleep(0.05)
-        return self.store.pending_count() == 0
+        return idle()
 
     def close(self) -> None:
         self._stop.set()
         self._wake.set()
         if self._thread.is_alive():
-            self._thread.join(5.0)
-        if self._conn is not None:
+            self._thread.join(self.timeout_s + 1.0)
+        # The worker owns the connection while it runs; close it only once it stopped.
+        if not self._thread.is_alive() and self._conn is not None:
             self._conn.close()
+            self._conn = None

@@ -58,6 +58,8 @@ _DEFAULT_DIMS = {
     "motorcycle": (2.1, 0.8, 1.4),
 }
 _FILTERS = {"cv": "kalman-cv", "ca": "kalman-ca", "baseline": "seed003"}
+#: Ground positions farther than this from the camera are not reported, m.
+MAX_RANGE_M = 1000.0
 #: A track's class is the keypoint network's vote once it is this sure on average.
 _CLASS_VOTE_MIN = 0.5
 
@@ -459,6 +461,10 @@ class EdgePipeline:
             if len(other):
                 ground[other] = box_ground_points(camera, boxes[other])
                 pos_std[other] = 0.5
+        # Rays grazing the horizon land absurdly far away: beyond the useful range of a
+        # roadside camera a position is noise, so the object stays unlocalised.
+        far = np.hypot(ground[:, 0], ground[:, 1]) > MAX_RANGE_M
+        ground[far] = np.nan
         t0 = lap("localize", t0)
 
         states: list[GroundState | None] = []
