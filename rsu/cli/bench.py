@@ -7,7 +7,8 @@ missing from this build is simply not offered.
 from __future__ import annotations
 
 import argparse
-import importlib
+
+from rsu.cli import register_modules
 
 BENCHMARKS: tuple[str, ...] = ("calibration", "sim", "keypoints", "pipeline", "server")
 
@@ -16,11 +17,4 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser = sub.add_parser("bench", help="run a benchmark (table, or --json)")
     bench_sub = parser.add_subparsers(dest="bench", metavar="BENCHMARK")
     bench_sub.required = True
-    for name in BENCHMARKS:
-        try:
-            module = importlib.import_module(f"rsu.bench.{name}")
-        except ModuleNotFoundError as exc:
-            if exc.name == f"rsu.bench.{name}":
-                continue
-            raise
-        module.register(bench_sub)
+    register_modules(bench_sub, "rsu.bench", BENCHMARKS)

@@ -8,7 +8,6 @@ command functions so that ``rsu --help`` stays instant.
 from __future__ import annotations
 
 import argparse
-import importlib
 import json
 import logging
 import sys
@@ -16,6 +15,7 @@ from collections.abc import Sequence
 
 from calibration.errors import CalibrationError
 from keypoints.errors import KeypointError
+from rsu.cli import register_modules
 from rsu.errors import RsuError
 
 log = logging.getLogger(__name__)
@@ -46,14 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
-    for name in SUBCOMMANDS:
-        try:
-            module = importlib.import_module(f"rsu.cli.{name}")
-        except ModuleNotFoundError as exc:
-            if exc.name == f"rsu.cli.{name}":
-                continue  # subcommand not part of this build
-            raise
-        module.register(sub)
+    register_modules(sub, "rsu.cli", SUBCOMMANDS)
     return parser
 
 

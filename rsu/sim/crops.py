@@ -33,6 +33,7 @@ from calibration.camera import Camera
 from calibration.templates import SHAPES, VEHICLE_CLASSES, VehicleShape
 from rsu.errors import InputError
 from rsu.sim import render as rd
+from rsu.sim.ground import ground_grid
 from rsu.sim.meshes import Mesh, vehicle_mesh
 from rsu.sim.visibility import OUTSIDE, keypoint_visibility
 
@@ -156,33 +157,6 @@ def _vehicle_instance(body: _Body, origin_xy: FloatArray, heading: float,
 # --- procedural background ----------------------------------------------------------------
 
 
-def _ground_grid(cam: Camera, w: int, h: int, step: int) -> tuple[FloatArray, FloatArray]:
-    """World ground coordinates (H, W, 2) m and ray length (H, W) m, interpolated from a
-    grid every ``step`` px; rays above the horizon are continued horizontally to 2 km."""
-    # cv2.resize (INTER_LINEAR) by an integer factor puts source node j at destination
-    # pixel j*step + (step-1)/2, so the nodes are sampled at exactly those pixels.
-    nu, nv = -(-w // step), -(-h // step)
-    gu = np.arange(nu) * step + (step - 1) / 2
-    gv = np.arange(nv) * step + (step - 1) / 2
-    uu, vv = np.meshgrid(gu, gv)
-    uv = np.column_stack([uu.ravel(), vv.ravel()])
-    pts = cam.intersect_plane(uv, 0.0)
-    c = cam.center
-    dist = np.linalg.norm(pts - c, axis=1)
-    bad = ~np.isfinite(dist) | (dist > 2000.0)
-    if np.any(bad):
-        rays = cam.rays(uv[bad])
-        horiz = rays[:, :2] / np.maximum(np.linalg.norm(rays[:, :2], axis=1, keepdims=True), 1e-9)
-        pts[bad, :2] = c[:2] + 2000.0 * horiz
-        dist[bad] = 2000.0
-    xy = pts[:, :2].reshape(len(gv), len(gu), 2).astype(np.float32)
-    dd = dist.reshape(len(gv), len(gu)).astype(np.float32)
-    full = (nu * step, nv * step)
-    xy = cv2.resize(xy, full, interpolation=cv2.INTER_LINEAR)
-    dd = cv2.resize(dd, full, interpolation=cv2.INTER_LINEAR)
-    return xy[:h, :w].astype(np.float64), dd[:h, :w]
-
-
 def _smooth_noise(rng: np.random.Generator, w: int, h: int, cells: int) -> NDArray[np.float32]:
     small = rng.standard_normal((cells, cells)).astype(np.float32)
     return cv2.resize(small, (w, h), interpolation=cv2.INTER_CUBIC)
@@ -197,7 +171,7 @@ def random_background(rng: np.random.Generator, cam: Camera, w: int, h: int,
     dashed or solid, white or yellow; asphalt grain and patches; a kerb and a verge beyond
     the road edges; sky and a random skyline where the ground is far away.
     """
-    xy, dist = _ground_grid(cam, w, h, step=8)
+    xy, dist = ground_grid(cam, w, h, step=8)
     t = np.array([np.cos(road_heading), np.sin(road_heading)], dtype=np.float32)
     n = np.array([-t[1], t[0]], dtype=np.float32)
     rel = (xy - road_origin).astype(np.float32)
