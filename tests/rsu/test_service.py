@@ -1,0 +1,104 @@
+"""The edge service end to end on a small synthetic clip: outputs, persistence, metrics."""
+
+from __future__ import annotations
+
+import json
+import math
+import urllib.request
+
+import cv2
+import numpy as np
+import pytest
+
+from calibration.camera import Camera
+from rsu.config import validate_config
+from rsu.service import EdgeService, read_key
+from rsu.sources import FileSource
+
+CAM = Camera.from_pose(400.0, 8.0, math.radians(20), cx=160, cy=120, image_size=(320, 240))
+
+
+@pytest.fixture(scope="module")
+def clip(tmp_path_factory):
+    """Two grey boxes driving down a textured road, 3 s at 20 fps."""
+    path = tmp_path_factory.mktemp("clip") / "clip.avi"
+    rng = np.random.default_rng(0)
+    road = rng.integers(80, 120, (240, 320, 3), dtype=np.uint8)
+    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 20.0, (320, 240))
+    for i in range(60):
+        img = road.copy()
+        for lane, speed in ((90, 2.0), (200, -1.5)):
+            y = int(60 + speed * i) % 200
+            cv2.rectangle(img, (lane, y), (lane + 30, y + 22), (230, 230, 230), -1)
+        w.write(img)
+    w.release()
+    return path
+
+
+def config(tmp_path, **extra):
+    pose = CAM.pose()
+    doc = {
+        "zenoh": {"enabled": False},
+        "keypoints": {"enabled": False},
+        "storage": {"path": str(tmp_path / "edge.db"), "snapshot_every_s": 1.0},
+        "calibration": {"mode": "fixed", "fixed": {
+            "f_px": CAM.f, "height_m": pose.height, "tilt_deg": math.degrees(pose.tilt)}},
+        "metrics": {"port": 0},
+    }
+    doc.update(extra)
+    return validate_config(doc, "test")
+
+
+def test_run_writes_outputs_and_serves_metrics(tmp_path, clip) -> None:
+    out = tmp_path / "out"
+    with EdgeService(config(tmp_path), source=FileSource(clip, start_ts=1.8e9), out=out) as svc:
+        n = svc.run()
+        port = svc.metrics_server.port
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5) as r:
+            metrics = r.read().decode()
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/healthz", timeout=5) as r:
+            health = json.loads(r.read())
+        pending = svc.store.pending_count()
+        snaps = svc.store.snapshots_between(0, 2e9)
+    assert n == 60
+    assert "rsu_frames_total 60" in metrics and 'rsu_stage_ms{stage="detect"}' in metrics
+    assert health["ok"] is True and health["calibrated"] is True
+    lines = (out / "objects.jsonl").read_text().splitlines()
+    assert len(lines) == 60
+    located = [o for ln in lines for o in json.loads(ln)["objects"] if "x_m" in o]
+    assert located, "the fixed camera should place the moving boxes on the ground"
+    cal = json.loads((out / "calibration.json").read_text())
+    assert cal["f_px"] == pytest.approx(400.0) and cal["source"] == "fixed"
+    # every published message is in the store for the back-haul (no server configured)
+    assert pending >= 60 + 1
+    assert len(snaps) == 3  # one per second of video
+
+
+def test_restart_resumes_the_persisted_camera(tmp_path, clip) -> None:
+    from rsu.store import EdgeStore
+
+    with EdgeStore(tmp_path / "edge.db") as st:
+        st.set_value("calibration", json.dumps({
+            "camera": CAM.to_dict(), "calib_version": 4, "info": {"n_vehicles": 60}}).encode())
+    cfg = config(tmp_path, calibration={"mode": "self"})
+    with EdgeService(cfg, source=FileSource(clip, start_ts=1.8e9)) as svc:
+        svc.run(max_frames=5)
+        cam, version = svc.pipeline.camera.get()
+        first = svc._latest_objects
+    assert version == 4 and svc.pipeline.camera.source == "persisted"
+    np.testing.assert_allclose(cam.R, CAM.R)
+    assert first.calibrated is True and first.calib_version == 4
+
+
+def test_key_file_rules(tmp_path) -> None:
+    from rsu.errors import ConfigError
+
+    good = tmp_path / "k.hex"
+    good.write_text("00112233445566778899aabbccddeeff00112233445566778899aabbccddeeff\n")
+    assert len(read_key(str(good))) == 32
+    short = tmp_path / "s.key"
+    short.write_bytes(b"abc")
+    with pytest.raises(ConfigError, match="at least 16"):
+        read_key(str(short))
+    with pytest.raises(ConfigError, match="cannot read"):
+        read_key(str(tmp_path / "missing"))
