@@ -806,6 +806,17 @@ class SequenceTracker:
             s.max_ts = ts
         return verdict
 
+    def forget(self, stream: object, seq: int, ts: float) -> None:
+        """Undo the record of ``(seq, ts)`` (the message could not be stored), so that a
+        resend of it is accepted (as ``out_of_order``) instead of dropped as a duplicate."""
+        st = self._streams.get(stream)
+        if st is None:
+            return
+        i = seq % self.window
+        if st.ring_seq[i] == seq and st.ring_ts[i] == ts:
+            st.ring_seq[i] = -1
+            st.stats.received -= 1
+
     def _reset(self, st: _Stream, _why: str) -> None:
         st.ring_seq = [-1] * self.window
         st.ring_ts = [0.0] * self.window

@@ -16,6 +16,7 @@ are dropped and counted (``bad_frames``) rather than passed on.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 import time
@@ -82,6 +83,9 @@ class SourceStats:
     frames: int = 0
     bad_frames: int = 0
     reconnects: int = 0
+    #: frames captured but replaced by a newer one before the pipeline took them
+    #: (``latest_only``): the explicit, counted way to stay real-time under load.
+    stale_dropped: int = 0
     down_since: float | None = None
 
 
@@ -176,8 +180,10 @@ class LiveSource(VideoSource):
         on_event: EventCallback | None = None,
         capture_factory: Callable[[str | int], Capture] = _open_cv_capture,
         sleep: Callable[[float], None] | None = None,
+        latest_only: bool = False,
     ) -> None:
         super().__init__(on_event)
+        self.latest_only = latest_only
         if backoff_initial_s <= 0 or backoff_max_s < backoff_initial_s:
             raise SourceError(
                 f"backoff: need 0 < initial ({backoff_initial_s}) <= max ({backoff_max_s})"
@@ -190,13 +196,62 @@ class LiveSource(VideoSource):
         self._sleep = sleep or (lambda s: self._stop.wait(s))
 
     def _connect(self) -> Capture | None:
-        cap = self._factory(self.target)
-        if cap.isOpened():
-            return cap
-        cap.release()
+        try:
+            cap = self._factory(self.target)
+            if cap.isOpened():
+                return cap
+            cap.release()
+        except Exception as exc:  # cv2.error or a driver fault: the camera is down
+            log.warning("%s: cannot open: %s", self.name, exc)
         return None
 
     def __iter__(self) -> Iterator[Frame]:
+        if self.latest_only:
+            yield from self._latest()
+            return
+        yield from self._frames()
+
+    def _latest(self) -> Iterator[Frame]:
+        """Capture on a thread at the camera's pace; hand out only the newest frame.
+
+        A frame replaced before it was taken is counted in ``stats.stale_dropped`` so the
+        consumer (the pipeline) never falls behind the camera and never hides it."""
+        cond = threading.Condition()
+        slot: list[Frame] = []
+        done = threading.Event()
+
+        def grab() -> None:
+            try:
+                for frame in self._frames():
+                    with cond:
+                        if slot:
+                            slot.clear()
+                            self.stats.stale_dropped += 1
+                        slot.append(frame)
+                        cond.notify()
+            finally:
+                done.set()
+                with cond:
+                    cond.notify()
+
+        t = threading.Thread(target=grab, name=f"grab-{self.name}", daemon=True)
+        t.start()
+        index = 0
+        try:
+            while True:
+                with cond:
+                    while not slot and not done.is_set():
+                        cond.wait(0.5)
+                    if not slot:
+                        return
+                    frame = slot.pop()
+                yield Frame(frame.image, frame.ts, index, frame.truth)
+                index += 1
+        finally:
+            self._stop.set()
+            t.join(5.0)
+
+    def _frames(self) -> Iterator[Frame]:
         delay = self._initial
         cap: Capture | None = None
         shape: tuple[int, ...] | None = None
@@ -215,9 +270,14 @@ class LiveSource(VideoSource):
                         delay = min(delay * 2, self._max)
                         self.stats.reconnects += 1
                         continue
-                ok, img = cap.read()
+                try:
+                    ok, img = cap.read()
+                except Exception as exc:  # cv2.error / driver fault: treat as a lost stream
+                    log.warning("%s: read raised %s", self.name, exc)
+                    ok, img = False, None
                 if not ok or img is None:
-                    cap.release()
+                    with contextlib.suppress(Exception):  # a broken capture may fail again
+                        cap.release()
                     cap = None
                     if up:
                         self.stats.down_since = time.time()

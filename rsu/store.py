@@ -18,6 +18,8 @@ carries on (the live Zenoh/UDP broadcast does not depend on the store).
 from __future__ import annotations
 
 import logging
+import math
+import shutil
 import sqlite3
 import threading
 import time
@@ -68,6 +70,7 @@ class StoreStats:
     evicted: int = 0
     evicted_unsent: int = 0
     write_errors: int = 0
+    low_disk_evictions: int = 0
 
 
 class EdgeStore:
@@ -78,6 +81,12 @@ class EdgeStore:
         retention_s: keep rows at most this long (default six hours, as in the seed).
         max_bytes: bound on stored payload + snapshot bytes.
         clock: time source (injectable for tests).
+        min_free_bytes: keep at least this much free on the store's file system: below
+            it the oldest rows are evicted (SQLite needs room even to delete rows, so a
+            disk that fills up completely would leave the store unable to free any).
+        disk_free: returns the free bytes of the store's file system (default:
+            ``shutil.disk_usage``; injectable for tests).
+        disk_check_s: how often the free space is checked, s.
     """
 
     def __init__(
@@ -87,6 +96,9 @@ class EdgeStore:
         retention_s: float = 6 * 3600.0,
         max_bytes: int = 2 * 1024**3,
         clock: Callable[[], float] = time.time,
+        min_free_bytes: int = 64 * 1024**2,
+        disk_free: Callable[[], int] | None = None,
+        disk_check_s: float = 1.0,
     ) -> None:
         if retention_s <= 0 or max_bytes <= 0:
             raise ValueError("retention_s and max_bytes must be positive")
@@ -95,6 +107,10 @@ class EdgeStore:
         self.retention_s = retention_s
         self.max_bytes = max_bytes
         self._clock = clock
+        self.min_free_bytes = int(min_free_bytes)
+        self._disk_free = disk_free or (lambda: shutil.disk_usage(self.path.parent).free)
+        self._disk_check_s = disk_check_s
+        self._last_disk_check = -math.inf
         self._lock = threading.Lock()
         self._db = sqlite3.connect(str(self.path), check_same_thread=False, isolation_level=None)
         self._db.execute("PRAGMA journal_mode=WAL")
@@ -110,18 +126,33 @@ class EdgeStore:
 
     # --- writing ------------------------------------------------------------------------
     def _write(self, sql: str, args: tuple, size: int) -> bool:
-        for attempt in range(2):
+        for attempt in range(3):
             try:
                 self._db.execute(sql, args)
                 self._bytes += size
                 self.stats.written += 1
                 return True
             except sqlite3.OperationalError as exc:  # disk full, read-only, locked
-                log.warning("edge store write failed (%s), attempt %d", exc, attempt + 1)
+                log.debug("edge store write failed (%s), attempt %d", exc, attempt + 1)
                 if attempt == 0:
+                    # On a full disk the write-ahead log is usually what cannot grow: fold
+                    # it into the database and cut it to zero, then try again.
+                    self._checkpoint()
+                elif attempt == 1:
                     self._evict(force_fraction=0.1)
+                    self._checkpoint()
+                last = exc
         self.stats.write_errors += 1
+        if self.stats.write_errors in (1, 10, 100) or self.stats.write_errors % 1000 == 0:
+            log.warning("edge store refused a write (%s); %d refused so far", last,
+                        self.stats.write_errors)
         return False
+
+    def _checkpoint(self) -> None:
+        try:
+            self._db.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+        except sqlite3.OperationalError as exc:
+            log.debug("edge store checkpoint failed: %s", exc)
 
     def put(self, topic: str, payload: bytes, ts: float) -> bool:
         """Append one encoded message; False when the disk refused it (counted)."""
@@ -160,8 +191,27 @@ class EdgeStore:
         return bytes(row[0]) if row else None
 
     # --- eviction -----------------------------------------------------------------------
+    def _disk_shortfall(self) -> int:
+        """Bytes to free to get back to ``min_free_bytes`` free (0: enough room)."""
+        now = time.monotonic()
+        if now - self._last_disk_check < self._disk_check_s:
+            return 0
+        self._last_disk_check = now
+        try:
+            free = int(self._disk_free())
+        except OSError:
+            return 0
+        return max(0, self.min_free_bytes - free)
+
     def _maybe_evict(self) -> None:
-        if self._bytes > self.max_bytes:
+        short = self._disk_shortfall()
+        if short:
+            self.stats.low_disk_evictions += 1
+            log.warning("edge store: disk nearly full, evicting %d bytes of the oldest rows",
+                        short)
+            self._evict(free_bytes=short)
+            self._checkpoint()
+        elif self._bytes > self.max_bytes:
             self._evict()
         else:
             cutoff = self._clock() - self.retention_s
@@ -169,7 +219,7 @@ class EdgeStore:
             if row[0] is not None and row[0] < cutoff:
                 self._evict()
 
-    def _evict(self, force_fraction: float = 0.0) -> None:
+    def _evict(self, force_fraction: float = 0.0, free_bytes: int = 0) -> None:
         """Drop rows stored longer than retention, then oldest rows until under ``max_bytes``."""
         cutoff = self._clock() - self.retention_s
         try:
@@ -181,29 +231,39 @@ class EdgeStore:
                 self.stats.evicted += cur.rowcount
                 if table == "messages":
                     self.stats.evicted_unsent += unsent
-            target = self.max_bytes * (1.0 - force_fraction) if force_fraction else self.max_bytes
             self._bytes = self._count_bytes()
+            # Forced (the disk refused a write): get a fraction under the bound.
+            target = self.max_bytes * (1.0 - force_fraction) if force_fraction else self.max_bytes
+            if free_bytes:
+                target = min(target, max(0, self._bytes - free_bytes))
             while self._bytes > target:
                 # Oldest rows first, acknowledged or not: the bound is a promise to the disk.
-                row = self._db.execute(
+                # Snapshots (large, least needed) go before messages; only as many rows as
+                # it takes to get under the bound.
+                snap = self._db.execute(
+                    "SELECT id, LENGTH(jpeg), acked FROM snapshots ORDER BY id LIMIT 16"
+                ).fetchall()
+                rows = snap or self._db.execute(
                     "SELECT id, LENGTH(payload), acked FROM messages ORDER BY id LIMIT 256"
                 ).fetchall()
-                snap = self._db.execute(
-                    "SELECT id, LENGTH(jpeg) FROM snapshots ORDER BY id LIMIT 16"
-                ).fetchall()
-                if not row and not snap:
+                if not rows:
                     break
-                if snap:
-                    self._db.execute(
-                        "DELETE FROM snapshots WHERE id <= ?", (snap[-1][0],)
-                    )
-                    self._bytes -= sum(s[1] for s in snap)
-                    self.stats.evicted += len(snap)
-                if row and self._bytes > target:
-                    self._db.execute("DELETE FROM messages WHERE id <= ?", (row[-1][0],))
-                    self._bytes -= sum(r[1] for r in row)
-                    self.stats.evicted += len(row)
-                    self.stats.evicted_unsent += sum(1 for r in row if not r[2])
+                table = "snapshots" if snap else "messages"
+                need = self._bytes - target
+                freed = n = unsent = 0
+                last_id = rows[0][0]
+                for rid, size, acked in rows:
+                    freed += int(size)
+                    n += 1
+                    unsent += not acked
+                    last_id = rid
+                    if freed >= need:
+                        break
+                self._db.execute(f"DELETE FROM {table} WHERE id <= ?", (last_id,))
+                self._bytes -= freed
+                self.stats.evicted += n
+                if table == "messages":
+                    self.stats.evicted_unsent += unsent
         except sqlite3.OperationalError as exc:
             log.error("edge store eviction failed: %s", exc)
 

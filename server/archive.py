@@ -291,6 +291,12 @@ class ArchiveWriter:
         self._files: dict[tuple[str, int, str], _HourFile] = {}
         self._lock = threading.RLock()
         self._last_retention = 0.0
+        #: Why the archive cannot be written right now (None: healthy). While set, new rows
+        #: are refused (ArchiveError) so senders keep them and retry; rows already accepted
+        #: stay buffered and :meth:`tick` retries them.
+        self.failing: str | None = None
+        self.failing_since: float | None = None
+        self._last_probe = 0.0
         self.root.mkdir(parents=True, exist_ok=True)
         self.recover()
 
@@ -346,7 +352,7 @@ class ArchiveWriter:
                     if self.fsync:
                         os.fsync(fh.fileno())
             except OSError as exc:
-                self.stats.write_errors += 1
+                self._fail(f"cannot append to {path}: {exc}")
                 raise ArchiveError(f"cannot append to {path}: {exc}") from exc
             self.stats.calibrations_written += 1
         return path
@@ -360,7 +366,7 @@ class ArchiveWriter:
                 path.parent.mkdir(parents=True, exist_ok=True)
                 _atomic_write(path, jpeg, self.fsync)
             except OSError as exc:
-                self.stats.write_errors += 1
+                self._fail(f"cannot write image {path}: {exc}")
                 raise ArchiveError(f"cannot write image {path}: {exc}") from exc
             self.stats.images_written += 1
         return path
@@ -369,11 +375,39 @@ class ArchiveWriter:
         date, hh = hour_parts(hour)
         return self.root / rsu_id / date / f"{hh}{KINDS[kind][0]}"
 
+    def _fail(self, why: str) -> None:
+        self.stats.write_errors += 1
+        if self.failing is None:
+            self.failing_since = self.clock()
+            log.error("archive not writable: %s", why)
+        self.failing = why
+
+    def check_writable(self) -> None:
+        """Raise :class:`ArchiveError` while the archive is failing (see ``failing``)."""
+        if self.failing is not None:
+            raise ArchiveError(f"archive not writable: {self.failing}")
+
+    def _probe(self) -> None:
+        """While failing with nothing buffered to retry: try a small write in the root."""
+        probe = self.root / ".write-probe.tmp"
+        try:
+            with open(probe, "wb") as fh:
+                fh.write(b"\0" * 4096)
+                fh.flush()
+            probe.unlink()
+        except OSError as exc:
+            self.failing = f"cannot write in {self.root}: {exc}"
+            probe.unlink(missing_ok=True)
+            return
+        log.info("archive writable again")
+        self.failing = self.failing_since = None
+
     def _append(self, rsu_id: str, ts: float, kind: str, text: str, rows: int) -> None:
         hour = hour_of(ts)
         key = (rsu_id, hour, kind)
         data = text.encode()
         with self._lock:
+            self.check_writable()
             hf = self._files.get(key)
             now = self.clock()
             if hf is None:
@@ -408,7 +442,7 @@ class ArchiveWriter:
                 fh.write((",".join(KINDS[kind][1]) + "\n").encode())
                 fh.flush()  # the header is on disk before any row
         except OSError as exc:
-            self.stats.write_errors += 1
+            self._fail(f"cannot open hour file {path}: {exc}")
             raise ArchiveError(f"cannot open hour file {path}: {exc}") from exc
         hf = _HourFile(path=path, hour=hour, kind=kind, fh=fh, last_write=now)
         self._files[(rsu_id, hour, kind)] = hf
@@ -418,35 +452,78 @@ class ArchiveWriter:
         if not hf.pending:
             return
         data = b"".join(hf.pending)
+        pos: int | None = None
         try:
-            hf.fh.write(data)  # type: ignore[union-attr]
-            hf.fh.flush()  # type: ignore[union-attr]
+            if hf.fh is None:  # closed after an earlier failed write
+                hf.fh = open(hf.path, "ab")
+            pos = hf.fh.tell()  # type: ignore[attr-defined]
+            hf.fh.write(data)  # type: ignore[attr-defined]
+            hf.fh.flush()  # type: ignore[attr-defined]
         except OSError as exc:
-            self.stats.write_errors += 1
+            # Disk full / read-only: part of the block may be on disk. Cut the file back to
+            # the last whole row and keep the block buffered, so the file never holds a
+            # torn row in its middle and no accepted row is lost; tick() retries.
+            self._fail(f"cannot write {hf.path}: {exc}")
+            self._rollback(hf, pos)
             raise ArchiveError(f"cannot write {hf.path}: {exc}") from exc
-        finally:
-            hf.pending.clear()
-            hf.pending_bytes = 0
+        hf.pending.clear()
+        hf.pending_bytes = 0
         self.stats.bytes_written += len(data)
+        if self.failing is not None:
+            log.info("archive writable again (%s)", hf.path)
+            self.failing = self.failing_since = None
 
-    def flush(self, rsu_id: str | None = None, hours: range | None = None) -> None:
-        """Write buffered rows now (all, or those of one RSU / some hours) — for queries."""
+    @staticmethod
+    def _rollback(hf: _HourFile, pos: int | None) -> None:
+        fh, hf.fh = hf.fh, None
+        if fh is not None:
+            try:
+                fh.close()  # type: ignore[attr-defined]  # its buffer fails again: dropped
+            except OSError:
+                pass
+        if pos is not None:
+            try:
+                os.truncate(hf.path, pos)
+            except OSError as exc:
+                log.error("cannot cut %s back to %d bytes: %s", hf.path, pos, exc)
+
+    def flush(
+        self, rsu_id: str | None = None, hours: range | None = None, *, quiet: bool = False
+    ) -> None:
+        """Write buffered rows now (all, or those of one RSU / some hours) — for queries.
+
+        ``quiet``: a failed write is left to :meth:`tick` instead of raising (a query
+        before a read still answers from what is on disk while the disk is full)."""
         with self._lock:
+            if quiet and self.failing is not None:
+                return
             for (rid, hour, _), hf in list(self._files.items()):
                 if rsu_id is not None and rid != rsu_id:
                     continue
                 if hours is not None and hour not in hours:
                     continue
-                self._flush_file(hf)
+                try:
+                    self._flush_file(hf)
+                except ArchiveError:
+                    if not quiet:
+                        raise
 
     # ---- closing --------------------------------------------------------------------
 
     def tick(self) -> None:
-        """Flush due buffers, close finished hours, apply retention (at most once a minute)."""
+        """Flush due buffers, close finished hours, apply retention (at most once a minute).
+
+        Raises ArchiveError when a buffer cannot be written (it stays buffered)."""
         with self._lock:
             now = self.clock()
+            if self.failing is not None and not any(h.pending for h in self._files.values()):
+                if now - self._last_probe >= 1.0:
+                    self._last_probe = now
+                    self._probe()
             for key, hf in list(self._files.items()):
-                if hf.pending and now - hf.first_pending >= self.flush_interval_s:
+                if hf.pending and (
+                    now - hf.first_pending >= self.flush_interval_s or self.failing is not None
+                ):
                     self._flush_file(hf)
                 hour_end = (hf.hour + 1) * 3600
                 if now >= hour_end + self.close_grace_s and now - hf.last_write >= min(
@@ -460,6 +537,8 @@ class ArchiveWriter:
     def _close(self, key: tuple[str, int, str], hf: _HourFile) -> None:
         self._flush_file(hf)
         fh = hf.fh
+        if fh is None:
+            fh = hf.fh = open(hf.path, "ab")
         try:
             if self.fsync:
                 os.fsync(fh.fileno())  # type: ignore[union-attr]
@@ -494,17 +573,23 @@ class ArchiveWriter:
         with self._lock:
             now = self.clock()
             for key, hf in list(self._files.items()):
-                if now >= (hf.hour + 1) * 3600:
-                    self._close(key, hf)
-                    continue
-                self._flush_file(hf)
                 try:
-                    if self.fsync:
-                        os.fsync(hf.fh.fileno())  # type: ignore[union-attr]
-                    hf.fh.close()  # type: ignore[union-attr]
+                    if now >= (hf.hour + 1) * 3600:
+                        self._close(key, hf)
+                        continue
+                    self._flush_file(hf)
+                    if hf.fh is not None:
+                        if self.fsync:
+                            os.fsync(hf.fh.fileno())  # type: ignore[attr-defined]
+                        hf.fh.close()  # type: ignore[attr-defined]
                 except OSError as exc:
-                    log.error("cannot close %s: %s", hf.path, exc)
-                del self._files[key]
+                    log.error(
+                        "cannot close %s: %s (%d rows buffered are lost)",
+                        hf.path,
+                        exc,
+                        len(hf.pending),
+                    )
+                self._files.pop(key, None)
 
     @property
     def open_files(self) -> list[Path]:
@@ -607,6 +692,36 @@ def iter_files(root: Path, rsu_id: str) -> Iterator[tuple[str, Path]]:
     for p in sorted(base.rglob("*")):
         if p.is_file() and not p.name.endswith(".tmp"):
             yield p.relative_to(root).as_posix(), p
+
+
+def archived_keys(root: Path, since_ts: float) -> dict[tuple[str, str], set[tuple[int, int]]]:
+    """``(seq, ts in ms)`` of every message with rows in the hour files modified since
+    ``since_ts``, per ``(rsu_id, type)`` — so that after a restart a store-and-forward
+    resend of a message the previous process already archived is recognised.
+
+    Reads only the first three cells of each row (ts, rsu_id, seq); gzipped (closed, old)
+    hours are skipped.
+    """
+    out: dict[tuple[str, str], set[tuple[int, int]]] = {}
+    for path in root.glob("*/*/*.csv"):
+        try:
+            if path.stat().st_mtime < since_ts:
+                continue
+            kind = "warnings" if path.name.endswith(".warnings.csv") else "objects"
+            with open(path, "rb") as fh:
+                next(fh, None)  # header
+                for line in fh:
+                    parts = line.split(b",", 3)
+                    if len(parts) < 4 or not line.endswith(b"\n"):
+                        continue
+                    try:
+                        key = (int(parts[2]), round(float(parts[0]) * 1000))
+                    except ValueError:
+                        continue
+                    out.setdefault((parts[1].decode(errors="replace"), kind), set()).add(key)
+        except OSError as exc:
+            log.error("cannot read %s for restart de-duplication: %s", path, exc)
+    return out
 
 
 def read_calibrations(root: Path, rsu_id: str) -> list[dict]:

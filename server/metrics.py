@@ -76,6 +76,14 @@ def render(bo: BackOffice) -> str:
         o.metric(
             "udp_rcvbuf_bytes", "gauge", "UDP socket receive buffer", [({}, bo.udp.rcvbuf_bytes)]
         )
+        drops = bo.udp.kernel_drops()
+        if drops is not None:
+            o.metric(
+                "udp_kernel_drops_total",
+                "counter",
+                "datagrams dropped by the kernel: receive buffer full (load shed)",
+                [({}, drops)],
+            )
         o.metric("chunks_total", "counter", "chunk datagrams received", [({}, r.chunks)])
         o.metric(
             "chunked_messages_total",

@@ -15,7 +15,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from server.archive import ArchiveWriter, list_rsus, read_calibrations
+from server.archive import ArchiveWriter, archived_keys, list_rsus, read_calibrations
 from server.config import ServerConfig
 from server.ingest.pipeline import Pipeline
 from server.ingest.udp import UdpReceiver
@@ -58,6 +58,9 @@ class BackOffice:
             max_future_s=config.limits.max_future_s,
             clock=clock,
         )
+        # A restart after a crash: resends of messages the last process archived but could
+        # not acknowledge are recognised as duplicates (edge retention is hours).
+        self.pipeline.seed_archived(archived_keys(self.writer.root, time.time() - 6 * 3600.0))
         self.udp: UdpReceiver | None = None
         self.zenoh: ZenohSubscriber | None = None
         self._stop = threading.Event()
@@ -132,6 +135,9 @@ class BackOffice:
 
         sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        # Accepted connections inherit this: without it h11 writes the head and the body of
+        # a response separately and Nagle + delayed ACK add ~40 ms to every request.
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         sock.bind((self.config.http.host, self.config.http.port))
         self.http_port = sock.getsockname()[1]
         config = uvicorn.Config(

@@ -4,7 +4,7 @@ Use::
 
     cal = SelfCalibrator(image_size=(1280, 720))
     for obs in observations:          # VehicleObservation, one per vehicle per frame
-        cal.update(obs)               # cheap: bookkeeping and a closed-form pose
+        cal.update(obs)               # cheap: bookkeeping, a closed-form pose, move check
         if cal.pending >= 10:
             cal.refine()              # off the hot path: robust joint fit of the window
     est = cal.estimate()              # camera, uncertainty, n_vehicles, converged flag
@@ -21,13 +21,23 @@ while the information of every vehicle seen is kept. Keypoints whose residual ex
 them); observations left with too few keypoints are dropped. A new camera version is
 published only when it is better supported than the published one (its uncertainty,
 normalised by the accuracy goals, shrank by ``publish_improvement``).
+
+Camera moved: once a version is published, the first observation of every new vehicle is
+placed on the ground with the current camera (pose and size factor, a 4-parameter robust
+fit) and its median keypoint residual and size factor recorded.
+When the median over the last ``moved_window`` vehicles exceeds ``moved_ratio`` times the
+median of the vehicles before them, or their fitted size factor shifts by more than
+``moved_scale`` (a bumped pole, a re-aimed or re-zoomed camera), the
+calibrator forgets every vehicle but the suspicious recent ones, drops its prior, and
+bootstraps again; the next estimate with ``publish_min_vehicles`` vehicles becomes a new
+version regardless of the old camera's support. ``moved_events`` records each detection.
 """
 
 from __future__ import annotations
 
 import logging
 import math
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -96,6 +106,14 @@ class SelfCalConfig:
         max_rmse_sigmas: a fit whose inlier reprojection RMSE exceeds this many noise
             levels is not trusted (the camera is re-bootstrapped at the next refinement).
         max_history: refinement summaries kept in ``history`` (the oldest are dropped).
+        moved_window: vehicles whose placement residual is compared with the earlier ones
+            to detect a moved camera (0 disables the detection).
+        moved_ratio: the camera counts as moved when the median placement residual of the
+            last ``moved_window`` vehicles exceeds this multiple of the earlier median...
+        moved_scale: ...or their median log size factor differs from the earlier one by
+            more than this (0.05: 5 %; a zoom shows here).
+        moved_min_baseline: earlier vehicles needed before the comparison is made.
+        moved_confirm: consecutive new vehicles for which the test must hold.
     """
 
     sigma_px: float = 1.5
@@ -123,6 +141,11 @@ class SelfCalConfig:
     publish_improvement: float = 0.1
     max_rmse_sigmas: float = 4.0
     max_history: int = 1000
+    moved_window: int = 10
+    moved_ratio: float = 1.6
+    moved_scale: float = 0.05
+    moved_min_baseline: int = 15
+    moved_confirm: int = 3
 
     def fit_settings(self) -> FitSettings:
         return FitSettings(
@@ -277,6 +300,15 @@ class SelfCalibrator:
         self._version = 0
         self.history: list[dict[str, Any]] = []
         self.n_seen = 0
+        # Camera-moved detection: (track id, residual px) of the newest vehicles, and the
+        # residuals of the vehicles before them (the reference).
+        self._recent: deque[tuple[int, float, float]] = deque(
+            maxlen=max(1, self.config.moved_window)
+        )  # (track id, residual px, log size factor)
+        self._reference: deque[tuple[float, float]] = deque(maxlen=200)
+        self._rebase = False
+        self._suspect = 0
+        self.moved_events: list[dict[str, Any]] = []
 
     # --- feeding ----------------------------------------------------------------------------
     @property
@@ -293,9 +325,11 @@ class SelfCalibrator:
     def update(self, obs: VehicleObservation) -> bool:
         """Take one observation; returns whether it was kept.
 
-        Cheap (no optimisation): validates, applies the per-track thinning, and when a
-        camera is known places the vehicle on the ground in closed form. Raises
-        CalibrationError for a class without a template.
+        Cheap: validates, applies the per-track thinning, and when a camera is known
+        places the vehicle on the ground in closed form; once a version is published, the
+        first observation of each new vehicle also gets a 4-parameter placement fit for
+        the camera-moved check (a few ms). Raises CalibrationError for a class without a
+        template.
         """
         self.n_seen += 1
         tmpl = self.templates.get(obs.cls)
@@ -319,10 +353,121 @@ class SelfCalibrator:
         item = _Obs(obs.t, obs.track_id, obs.cls, obs.uv.copy(), weight, tmpl.keypoints)
         if self._glob is not None:
             item.pose = self._closed_form_poses([item])[0]
+        new_track = not track.obs
         track.obs.append(item)
         track.last_t = obs.t
         self._pending += 1
+        if new_track:
+            self._watch_for_move(item)
         return True
+
+    # --- camera moved -----------------------------------------------------------------------
+    @property
+    def camera_moved(self) -> int:
+        """How many times a moved camera was detected."""
+        return len(self.moved_events)
+
+    def _placement_check(self, item: _Obs) -> tuple[float, float]:
+        """Place ``item`` with the current camera: a 4-parameter robust fit of its pose and
+        size factor from the closed-form start. Returns (median keypoint residual px,
+        log size factor); (inf, 0) when it cannot be placed.
+
+        A camera that moved shows in both: tilt/height changes leave shape residuals, a
+        zoom (f) is absorbed by the size factor, which then leaves its class' range.
+        """
+        from scipy.optimize import least_squares
+
+        if item.pose is None or not np.all(np.isfinite(item.pose)):
+            return math.inf, 0.0
+        data, _ = self._window([item])
+        vis = data.weight[0] > 0
+        glob = self._glob
+
+        def resid(x: FloatArray) -> FloatArray:
+            err, _ = reprojection(glob, x[None, :3], np.exp(x[3:4]), data)
+            return err[0][vis].ravel()
+
+        x0 = np.r_[item.pose, 0.0]
+        try:
+            sol = least_squares(
+                resid, x0, loss="soft_l1", f_scale=2.0 * self.config.sigma_px, max_nfev=30
+            )
+        except ValueError:  # non-finite residuals at the start
+            return math.inf, 0.0
+        norm = np.linalg.norm(sol.fun.reshape(-1, 2), axis=1)
+        return float(np.median(norm)), float(sol.x[3])
+
+    def _watch_for_move(self, item: _Obs) -> None:
+        cfg = self.config
+        if cfg.moved_window <= 0 or self._published is None or self._glob is None:
+            return
+        if len(self._recent) == self._recent.maxlen:
+            self._reference.append(self._recent[0][1:])
+        res, log_s = self._placement_check(item)
+        self._recent.append((item.track_id, res, log_s))
+        if len(self._reference) < cfg.moved_min_baseline or len(self._recent) < cfg.moved_window:
+            return
+        ref = np.array(self._reference)
+        rec = np.array([r[1:] for r in self._recent])
+        ref_res, ref_s = np.median(ref, axis=0)
+        now_res, now_s = np.median(rec, axis=0)
+        # Size test: the median log size factor of the window against the reference's,
+        # beyond 4 standard errors of a median (robust spread) and moved_scale at least.
+        mad = 1.4826 * float(np.median(np.abs(ref[:, 1] - ref_s)))
+        s_thr = max(cfg.moved_scale, 4.0 * 1.25 * mad / math.sqrt(len(rec)))
+        res_moved = now_res > cfg.moved_ratio * max(ref_res, 0.5 * cfg.sigma_px)
+        size_moved = abs(now_s - ref_s) > s_thr
+        if not (res_moved or size_moved):
+            self._suspect = 0
+            return
+        self._suspect += 1
+        if self._suspect < cfg.moved_confirm:
+            return  # a few odd vehicles in a row are not yet a moved camera
+        self._suspect = 0
+        # The suspicious vehicles: those that fail the same tests one by one.
+        keep = {
+            tid
+            for tid, r, ls in self._recent
+            if (res_moved and r > cfg.moved_ratio * ref_res)
+            or (
+                size_moved
+                and (ls - ref_s) * (now_s - ref_s) > 0
+                and abs(ls - ref_s) > 0.5 * abs(now_s - ref_s)
+            )
+        }
+        event = {
+            "n_seen": self.n_seen,
+            "t": item.t,
+            "residual_px": float(now_res),
+            "reference_px": float(ref_res),
+            "size_factor": math.exp(now_s - ref_s),
+            "kept_vehicles": len(keep),
+            "version_before": self._version,
+        }
+        self.moved_events.append(event)
+        log.warning(
+            "camera moved? placement residual %.1f px vs %.1f px before, size factor %.3f: "
+            "re-calibrating from the %d newest vehicles",
+            event["residual_px"],
+            event["reference_px"],
+            event["size_factor"],
+            len(keep),
+        )
+        for tid in list(self._tracks):
+            if tid not in keep:
+                del self._tracks[tid]
+        for tr in self._tracks.values():
+            tr.scale = 1.0
+            for o in tr.obs:
+                o.pose, o.active = None, True
+                o.inlier = np.ones(NUM_KEYPOINTS, dtype=bool)
+        self._glob = None
+        self._prior = None
+        self._n_marg_tracks = self._n_marg_obs = 0
+        self._estimate = None
+        self._recent.clear()
+        self._reference.clear()
+        self._rebase = True
 
     # --- estimation -------------------------------------------------------------------------
     def estimate(self, *, refine: bool = True) -> SelfCalEstimate | None:
@@ -369,6 +514,8 @@ class SelfCalibrator:
             self._glob = None
             self._prior = None
             self._n_marg_tracks = self._n_marg_obs = 0
+            self._recent.clear()  # residuals against a camera no longer trusted
+            self._reference.clear()
             return self._estimate
         self._glob = result.glob
         est = self._make_estimate(result, items, rmse)
@@ -602,8 +749,13 @@ class SelfCalibrator:
         if est.n_vehicles < cfg.publish_min_vehicles or not np.isfinite(est.support):
             return
         pub = self._published
-        if pub is not None and est.support > (1.0 - cfg.publish_improvement) * pub.support:
+        if (
+            pub is not None
+            and not self._rebase
+            and est.support > (1.0 - cfg.publish_improvement) * pub.support
+        ):
             return
+        self._rebase = False  # a moved camera's first estimate replaces the old camera
         self._version += 1
         published = SelfCalEstimate(**{**est.__dict__, "version": self._version})
         self._published = published

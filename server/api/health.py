@@ -18,11 +18,17 @@ metrics_router = APIRouter(tags=["health"])
 def healthz(request: Request) -> dict[str, Any]:
     bo = backoffice(request)
     udp_alive = bo.udp is None or (bo.udp._thread is not None and bo.udp._thread.is_alive())
+    failing = bo.writer.failing
     return {
-        "status": "ok" if udp_alive else "degraded",
+        "status": "ok" if udp_alive and failing is None else "degraded",
+        "archive_writable": failing is None,
+        "archive_error": failing,
+        "archive_failing_since": bo.writer.failing_since,
+        "archive_write_errors": bo.writer.stats.write_errors,
         "uptime_s": round(bo.clock() - bo.started_at, 3),
         "udp_port": None if bo.udp is None else bo.udp.port,
         "udp_alive": udp_alive,
+        "udp_kernel_drops": None if bo.udp is None else bo.udp.kernel_drops(),
         "zenoh": bo.zenoh is not None,
         "archive": str(bo.writer.root),
         "open_files": len(bo.writer.open_files),

@@ -10,6 +10,7 @@ from fastapi.responses import JSONResponse
 
 from rsu.messages import MAX_IMAGE_BYTES, TS_MAX, TS_MIN
 from server.api.deps import backoffice, check_rsu_id, require_write
+from server.archive import ArchiveError
 
 router = APIRouter(tags=["ingest"], dependencies=[Depends(require_write)])
 
@@ -24,10 +25,27 @@ async def ingest(request: Request) -> Any:
     body = await request.body()
     out = bo.pipeline.handle_payload(body, "http")
     if out.accepted:
+        # The answer acknowledges the message: its rows reach the kernel first, so a crash
+        # of this process (kill -9) after the answer cannot lose what the edge deleted.
+        try:
+            bo.writer.flush(out.message.rsu_id if out.message is not None else None)
+        except ArchiveError as exc:
+            return JSONResponse(
+                {"detail": {"reason": "archive_error", "message": str(exc)}},
+                status_code=503,
+                headers={"Retry-After": "5"},
+            )
         return {"accepted": True, "verdict": out.reason}
     if out.reason == "duplicate":
         # Idempotent resend: already stored once.
         return {"accepted": False, "verdict": "duplicate"}
+    if out.reason == "archive_error":
+        # The server's disk, not the message: 503 so store-and-forward keeps it and retries.
+        return JSONResponse(
+            {"detail": {"reason": out.reason, "message": out.detail}},
+            status_code=503,
+            headers={"Retry-After": "5"},
+        )
     return JSONResponse({"detail": {"reason": out.reason, "message": out.detail}}, status_code=422)
 
 

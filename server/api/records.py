@@ -55,7 +55,7 @@ def records_response(
         page = run_query(
             bo.writer.root,
             q,
-            before_read=lambda rid, hours: bo.writer.flush(rid, hours),
+            before_read=lambda rid, hours: bo.writer.flush(rid, hours, quiet=True),
             as_csv=fmt == "csv",
             columnar=fmt == "json" and layout == "columns",
         )

@@ -80,7 +80,16 @@ class Pipeline:
         self.rejected: Counter[str] = Counter()  # by reason
         self.by_transport: Counter[str] = Counter()
         self.duplicates = 0
+        #: (seq, ts ms) of messages archived by an earlier process, per (rsu_id, type):
+        #: resends of those after a restart are duplicates too (see seed_archived).
+        self._archived: dict[tuple[str, str], set[tuple[int, int]]] = {}
         self._lock = threading.Lock()
+
+    def seed_archived(self, keys: dict[tuple[str, str], set[tuple[int, int]]]) -> None:
+        """Remember messages already in the archive (from :func:`archived_keys`)."""
+        with self._lock:
+            for stream, seen in keys.items():
+                self._archived.setdefault(stream, set()).update(seen)
 
     def reject(self, reason: str, detail: str = "") -> Outcome:
         """Count a rejection decided outside (e.g. a bad chunk in the UDP receiver)."""
@@ -129,7 +138,19 @@ class Pipeline:
         if strict and abs(now - msg.ts) > self.replay_window_s:
             return self.reject("replay_window", f"ts {msg.ts} outside the replay window")
         with self._lock:
+            if self.writer.failing is not None and isinstance(
+                msg, ObjectsMessage | WarningsMessage | CalibrationMessage | ImageMessage
+            ):
+                # Refused before it is counted as seen: the sender keeps it and resends.
+                self.rejected["archive_error"] += 1
+                return Outcome(False, "archive_error", msg, self.writer.failing)
             verdict = self.tracker.observe((msg.rsu_id, msg.type), msg.seq, msg.ts)
+            archived = self._archived.get((msg.rsu_id, msg.type))
+            if archived and verdict != "duplicate":
+                k = (msg.seq, round(round(msg.ts, 3) * 1000))
+                if k in archived:
+                    archived.discard(k)  # the tracker knows it from now on
+                    verdict = "duplicate"
             if verdict == "duplicate":
                 self.duplicates += 1
                 if strict:
@@ -142,6 +163,7 @@ class Pipeline:
                 n = self._store(msg)
             except ArchiveError as exc:
                 log.error("%s", exc)
+                self.tracker.forget((msg.rsu_id, msg.type), msg.seq, msg.ts)
                 self.rejected["archive_error"] += 1
                 return Outcome(False, "archive_error", msg, str(exc))
             self.accepted[msg.type] += 1

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import os
 import socket
 import threading
 from dataclasses import dataclass
@@ -113,6 +114,22 @@ class UdpReceiver:
             stats.datagrams += 1
             stats.bytes += len(data)
             process_datagram(reassembler, pipeline, data, addr)
+
+    def kernel_drops(self) -> int | None:
+        """Datagrams the kernel dropped on this socket because its receive buffer was full
+        (Linux ``/proc/net/udp`` "drops" column); None where that cannot be read. This is
+        where an overloaded receiver sheds load, so it is exported as a counter."""
+        try:
+            inode = str(os.fstat(self.sock.fileno()).st_ino)
+            with open("/proc/net/udp", encoding="ascii") as fh:
+                next(fh)
+                for line in fh:
+                    cells = line.split()
+                    if len(cells) >= 13 and cells[9] == inode:
+                        return int(cells[-1])
+        except (OSError, ValueError, StopIteration):
+            return None
+        return None
 
     def stop(self) -> None:
         self._stop.set()

@@ -16,8 +16,14 @@ def zenoh_config(
     listen: list[str] | None = None,
     connect: list[str] | None = None,
     multicast_scouting: bool = False,
+    tls: dict[str, Any] | None = None,
 ) -> Any:
-    """A ``zenoh.Config`` with explicit endpoints (multicast scouting off by default)."""
+    """A ``zenoh.Config`` with explicit endpoints (multicast scouting off by default).
+
+    ``tls``: Zenoh's ``transport/link/tls`` section for ``tls/HOST:PORT`` endpoints, e.g.
+    ``{"root_ca_certificate": "ca.pem", "listen_certificate": "server.pem",
+    "listen_private_key": "server.key"}``.
+    """
     import zenoh
 
     conf = zenoh.Config()
@@ -27,6 +33,8 @@ def zenoh_config(
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
+    if tls:
+        conf.insert_json5("transport/link/tls", json.dumps(tls))
     return conf
 
 
@@ -45,8 +53,10 @@ class ZenohSubscriber:
         connect: list[str] | None = None,
         key_expr: str = "rsu/**",
         multicast_scouting: bool = False,
+        tls: dict[str, Any] | None = None,
     ) -> None:
         self.pipeline = pipeline
+        self.tls = dict(tls or {})
         self.mode = mode
         self.listen = list(listen or [])
         self.connect = list(connect or [])
@@ -59,7 +69,7 @@ class ZenohSubscriber:
     def start(self) -> ZenohSubscriber:
         import zenoh
 
-        conf = zenoh_config(self.mode, self.listen, self.connect, self.multicast_scouting)
+        conf = zenoh_config(self.mode, self.listen, self.connect, self.multicast_scouting, self.tls)
         self._session = zenoh.open(conf)
         self._sub = self._session.declare_subscriber(self.key_expr, self._on_sample)
         log.info(
