@@ -32,6 +32,11 @@ class SourceConfig(BaseModel):
     sim_seed: int = Field(0, ge=0, description="Seed of a sim: source.")
     backoff_initial_s: float = Field(0.5, gt=0, le=60, description="First reconnect delay, s.")
     backoff_max_s: float = Field(30.0, gt=0, le=3600, description="Longest reconnect delay, s.")
+    latest_only: bool = Field(
+        True,
+        description="Live cameras: always process the newest frame, dropping (and counting) "
+        "frames the pipeline was too slow for, instead of falling behind.",
+    )
 
 
 class PreprocessConfig(BaseModel):

@@ -125,8 +125,12 @@ class EdgeService:
         self.events: list[SourceEvent] = []
         self._event_lock = threading.Lock()
         c = config
-        self.source = source or open_source(c.source.uri, on_event=self._on_source_event,
-                                            sim_seed=c.source.sim_seed)
+        self.source = source or open_source(
+            c.source.uri, on_event=self._on_source_event, sim_seed=c.source.sim_seed,
+            live_options={"backoff_initial_s": c.source.backoff_initial_s,
+                          "backoff_max_s": c.source.backoff_max_s,
+                          "latest_only": c.source.latest_only},
+        )
         if source is not None and getattr(source, "_on_event", None) is None:
             source._on_event = self._on_source_event
         self._detector = detector
@@ -214,6 +218,9 @@ class EdgeService:
                 lambda: self.store.stats.write_errors)
         m.gauge("source_bad_frames_total", "Frames dropped as unusable.",
                 lambda: self.source.stats.bad_frames)
+        m.gauge("source_stale_dropped_total",
+                "Live frames skipped because the pipeline was busy (latest_only).",
+                lambda: getattr(self.source.stats, "stale_dropped", 0))
 
         def health() -> tuple[bool, dict[str, object]]:
             down = self.source.stats.down_since is not None

@@ -321,8 +321,14 @@ def open_source(
     start_ts: float | None = None,
     sim_seed: int = 0,
     sim_duration_s: float | None = None,
+    live_options: dict[str, Any] | None = None,
 ) -> VideoSource:
-    """Open a source from its URI (see the module docstring); errors name the URI."""
+    """Open a source from its URI (see the module docstring); errors name the URI.
+
+    ``live_options`` go to :class:`LiveSource` for cameras (backoff_initial_s,
+    backoff_max_s, latest_only).
+    """
+    live = dict(live_options or {})
     if not uri:
         raise SourceError("source URI is empty")
     if uri.startswith("sim:"):
@@ -335,7 +341,7 @@ def open_source(
             index = int(uri[4:])
         except ValueError as exc:
             raise SourceError(f"bad USB camera URI {uri!r}: expected usb:<index>") from exc
-        return LiveSource(index, on_event=on_event)
+        return LiveSource(index, on_event=on_event, **live)
     if "://" in uri:
-        return LiveSource(uri, on_event=on_event)
+        return LiveSource(uri, on_event=on_event, **live)
     return FileSource(uri, start_ts=start_ts, on_event=on_event)

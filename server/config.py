@@ -79,6 +79,11 @@ class ZenohConfig(BaseModel):
     multicast_scouting: bool = Field(
         False, description="enable multicast scouting (off: only the listed endpoints)"
     )
+    tls: dict[str, str | bool] | None = Field(
+        None,
+        description="Zenoh transport/link/tls settings for tls/ endpoints (e.g. "
+        "root_ca_certificate, listen_private_key, listen_certificate, enable_mtls)",
+    )
 
 
 class AuthConfig(BaseModel):

@@ -96,6 +96,7 @@ class BackOffice:
                 connect=c.zenoh.connect,
                 key_expr=c.zenoh.key_expr,
                 multicast_scouting=c.zenoh.multicast_scouting,
+                tls=c.zenoh.tls or None,
             ).start()
         self._ticker = threading.Thread(target=self._tick_loop, name="archive-tick", daemon=True)
         self._ticker.start()

@@ -22,6 +22,9 @@ source:
   backoff_initial_s: 0.5
   # ...up to this longest delay, s.
   backoff_max_s: 30.0
+  # Live cameras: always process the newest frame and count the ones skipped while the
+  # pipeline was busy (metric rsu_source_stale_dropped_total), rather than fall behind.
+  latest_only: true
 
 preprocess:
   # Contrast enhancement (CLAHE on the L channel): auto = only when the scene is dark.

@@ -59,6 +59,10 @@ zenoh:
   key_expr: rsu/**
   # Discover peers by UDP multicast (off: only the endpoints above).
   multicast_scouting: false
+  # Zenoh's transport/link/tls section, used by tls/HOST:PORT endpoints (see
+  # deploy/zenoh/README.md): root_ca_certificate, listen_private_key, listen_certificate,
+  # enable_mtls, connect_private_key, connect_certificate. null: plain tcp/ only.
+  tls: null
 
 auth:
   # HMAC-SHA256 secret per rsu_id, the same bytes as that unit's security.key_file: UTF-8
