@@ -29,7 +29,7 @@ class HourglassConfig:
     channels: int = 64  # feature width inside the hourglass
     stacks: int = 1
     order: int = 3  # number of max-pool steps inside one hourglass
-    stem_stride: int = 2  # heat-map side = input_size / stem_stride
+    stem_stride: int = 4  # heat-map side = input_size / stem_stride
     beta: float = 25.0  # soft-argmax sharpness on heat maps with a peak ~1
 
     @property
@@ -129,6 +129,9 @@ class KeypointHourglass(nn.Module):
             nn.Sequential(Residual(c, c), ConvBnRelu(c, c, 1)) for _ in range(cfg.stacks)
         )
         self.heads = nn.ModuleList(nn.Conv2d(c, NUM_KEYPOINTS, 1) for _ in range(cfg.stacks))
+        for head in self.heads:  # start from flat heat maps: no spurious peaks to unlearn
+            nn.init.normal_(head.weight, std=1e-3)
+            nn.init.zeros_(head.bias)
         # re-inject features and heat maps between stacks (intermediate supervision)
         self.merge_feat = nn.ModuleList(nn.Conv2d(c, c, 1) for _ in range(cfg.stacks - 1))
         self.merge_heat = nn.ModuleList(

@@ -7,27 +7,9 @@ horizontal image flip, the three planes of the source report and the drawing ske
 
 from __future__ import annotations
 
+from calibration.templates import KEYPOINT_NAMES as _NAMES
+from calibration.templates import VEHICLE_CLASSES as _CLASSES
 from keypoints.errors import LabelError
-
-try:  # the lead's templates module owns the names; fall back to the contract table
-    from calibration.templates import KEYPOINT_NAMES as _NAMES
-    from calibration.templates import VEHICLE_CLASSES as _CLASSES
-except ImportError:  # pragma: no cover - only before calibration/templates.py exists
-    _NAMES = (
-        "left_front_wheel",
-        "right_front_wheel",
-        "left_back_wheel",
-        "right_back_wheel",
-        "left_front_light",
-        "right_front_light",
-        "left_back_light",
-        "right_back_light",
-        "upper_left_windshield",
-        "upper_right_windshield",
-        "upper_left_rearwindow",
-        "upper_right_rearwindow",
-    )
-    _CLASSES = ("car", "suv", "van", "pickup", "bus", "truck")
 
 #: The 12 keypoint names in contract order (index i of every (12, ...) array).
 KEYPOINT_NAMES: tuple[str, ...] = tuple(_NAMES)

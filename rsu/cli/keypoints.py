@@ -94,7 +94,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     o.add_argument("--frames", type=int, nargs="+", default=[0, 100, 200, 300])
     o.add_argument("--detector", default="fastestdet", help="detector KIND[:MODEL] for boxes")
     o.add_argument("--min-box", type=float, default=16.0, help="skip smaller boxes, px")
-    o.add_argument("--scale", type=int, default=2, help="upscale factor of the drawing")
+    o.add_argument("--scale", type=int, default=4, help="upscale factor of the drawing")
     o.add_argument("--model", type=Path, default=None, help="ONNX model (default: shipped)")
     o.add_argument("--out", type=Path, default=Path("keypoints_overlay.png"))
     o.set_defaults(func=_map_errors(cmd_overlay))
@@ -207,7 +207,6 @@ def cmd_overlay(args: argparse.Namespace) -> int:
     import cv2
     import numpy as np
 
-    from keypoints.draw import draw_keypoints
     from keypoints.infer import KeypointPredictor
     from rsu.detect.base import create_detector
 
@@ -231,24 +230,13 @@ def cmd_overlay(args: argparse.Namespace) -> int:
                 )
                 kps = predictor.predict(frame, boxes[big])
                 n_vehicles += len(kps)
-                tile = draw_keypoints(frame, kps, scale=args.scale)
-                cv2.putText(
-                    tile,
-                    f"frame {index}",
-                    (6, 16),
-                    cv2.FONT_HERSHEY_SIMPLEX,
-                    0.5,
-                    (255, 255, 255),
-                    1,
-                    cv2.LINE_AA,
-                )
-                tiles.append(tile)
+                tiles += _vehicle_tiles(frame, kps, index, args.scale)
             index += 1
     finally:
         cap.release()
     if not tiles:
-        raise InputError(f"none of frames {args.frames} found in {args.video}")
-    cols = 2 if len(tiles) > 1 else 1
+        raise InputError(f"no vehicles found on frames {args.frames} of {args.video}")
+    cols = min(4, len(tiles))
     while len(tiles) % cols:
         tiles.append(np.zeros_like(tiles[0]))
     rows = [np.hstack(tiles[i : i + cols]) for i in range(0, len(tiles), cols)]
@@ -256,6 +244,37 @@ def cmd_overlay(args: argparse.Namespace) -> int:
     cv2.imwrite(str(args.out), np.vstack(rows))
     print(f"{n_vehicles} vehicles on {len(args.frames)} frames -> {args.out}")
     return 0
+
+
+def _vehicle_tiles(frame, kps, index: int, scale: int, side: int = 200) -> list:
+    """One zoomed tile per vehicle: the frame drawn at ``scale`` around the box."""
+    import cv2
+    import numpy as np
+
+    from keypoints.draw import draw_keypoints
+
+    drawn = draw_keypoints(frame, kps, scale=scale)
+    h, w = drawn.shape[:2]
+    tiles = []
+    for n in range(len(kps)):
+        b = kps.box[n] * scale
+        c = (b[:2] + b[2:]) / 2
+        half = 0.7 * max(b[2] - b[0], b[3] - b[1])
+        x1, y1 = (int(max(0, v)) for v in c - half)
+        x2, y2 = int(min(w, c[0] + half)), int(min(h, c[1] + half))
+        tile = cv2.resize(drawn[y1:y2, x1:x2], (side, side), interpolation=cv2.INTER_AREA)
+        cv2.putText(
+            tile,
+            f"frame {index}",
+            (4, side - 6),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.4,
+            (255, 255, 255),
+            1,
+            cv2.LINE_AA,
+        )
+        tiles.append(np.ascontiguousarray(tile))
+    return tiles
 
 
 def _nan_to_none(doc: object) -> object:

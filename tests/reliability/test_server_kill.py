@@ -23,7 +23,8 @@ PER_MESSAGE = 10
 
 def run_stream(tmp_path: Path, n_messages: int, kills: int, seed: int, duration_s: float) -> dict:
     """Stream ``n_messages`` x 10 records over about ``duration_s`` through the edge store
-    to a server that is killed ``kills`` times at random moments; returns the figures."""
+    to a server that is killed ``kills`` times at random moments of the stream; returns the
+    figures."""
     rng = random.Random(seed)
     srv = ServerProcess(tmp_path / "archive", free_port())
     srv.start()
@@ -31,9 +32,11 @@ def run_stream(tmp_path: Path, n_messages: int, kills: int, seed: int, duration_
     bh = HttpBackhaul(store, srv.url, token=TOKEN, batch=200, retry_s=0.1, timeout_s=2.0)
     ts0 = time.time() - 1800.0
     done = threading.Event()
+    progress = [0]
 
     def produce() -> None:
         for seq in range(n_messages):
+            progress[0] = seq
             store.put(
                 "objects", encode(objects_msg(seq, ts0 + seq * 0.01, PER_MESSAGE)), ts0 + seq * 0.01
             )
@@ -49,9 +52,14 @@ def run_stream(tmp_path: Path, n_messages: int, kills: int, seed: int, duration_
     outages: list[float] = []
     mid_stream = 0
     try:
-        for _ in range(kills):
-            # A random moment while records are flowing.
-            time.sleep(rng.uniform(0.2, 1.6 * duration_s / kills))
+        span = n_messages / (kills + 1)
+        for k in range(kills):
+            # A random moment while records are flowing: around the (k+1)-th of kills+1
+            # even steps of the stream, jittered, so that every kill lands mid-stream
+            # however fast or slow the machine is.
+            target = int(span * (k + 1) + rng.uniform(-span / 4, span / 4))
+            while progress[0] < target and not done.is_set():
+                time.sleep(0.01)
             mid_stream += not done.is_set() and store.pending_count() > 0
             srv.kill()
             down = time.monotonic()
@@ -101,6 +109,6 @@ def test_random_kills_during_a_50k_record_stream(tmp_path) -> None:
     fig = run_stream(tmp_path, n_messages=n, kills=6, seed=8, duration_s=20.0)
     check_exact(fig["rows"], n)
     assert len(fig["rows"]) == 50_000
-    assert fig["starts"] == 7 and fig["kills_mid_stream"] >= 5
+    assert fig["starts"] == 7 and fig["kills_mid_stream"] == 6
     fig.pop("rows")
     print(f"\nkill -9 x6 during 50k records: {fig}")

@@ -1,0 +1,138 @@
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from keypoints.infer import DEFAULT_MODEL
+
+RSU = [sys.executable, "-m", "rsu.cli.main"]
+
+
+def _rsu(*args, check=True):
+    return subprocess.run([*RSU, *args], capture_output=True, text=True, check=check)
+
+
+@pytest.fixture
+def frame_file(tmp_path):
+    from tests.keypoints.synthetic import synthetic_crops
+
+    frame = np.full((240, 320, 3), 100, np.uint8)
+    crop = synthetic_crops(1, seed=3)[0]
+    frame[50:146, 60:156] = crop.image
+    path = tmp_path / "frame.png"
+    cv2.imwrite(str(path), frame)
+    box = crop.box + np.array([60, 50, 60, 50])
+    return path, box
+
+
+def test_predict_json_follows_the_contract(frame_file):
+    path, box = frame_file
+    out = _rsu(
+        "keypoints",
+        "predict",
+        "--image",
+        str(path),
+        "--box",
+        *map(str, box),
+        "--box",
+        "10",
+        "10",
+        "60",
+        "40",
+        "--json",
+    )
+    doc = json.loads(out.stdout)
+    assert isinstance(doc, list) and len(doc) == 2
+    v = doc[0]
+    assert v["box"] == pytest.approx(list(box), abs=1e-3)
+    assert v["class"] in ("car", "suv", "van", "pickup", "bus", "truck")
+    assert len(v["keypoints"]) == 12 and all(len(k) == 3 for k in v["keypoints"])
+    assert all(0.0 <= k[2] <= 1.0 for k in v["keypoints"])
+
+
+def test_predict_errors_exit_2_and_name_the_input(tmp_path, frame_file):
+    path, _ = frame_file
+    r = _rsu(
+        "keypoints",
+        "predict",
+        "--image",
+        str(tmp_path / "nope.png"),
+        "--box",
+        "0",
+        "0",
+        "10",
+        "10",
+        check=False,
+    )
+    assert r.returncode == 2 and "nope.png" in r.stderr
+    r = _rsu(
+        "keypoints",
+        "predict",
+        "--image",
+        str(path),
+        "--box",
+        "0",
+        "0",
+        "10",
+        "10",
+        "--model",
+        str(tmp_path / "missing.onnx"),
+        check=False,
+    )
+    assert r.returncode == 2 and "missing.onnx" in r.stderr
+    r = _rsu(
+        "keypoints", "predict", "--image", str(path), "--box", "5", "5", "1", "20", check=False
+    )
+    assert r.returncode == 2 and "box" in r.stderr
+
+
+def test_eval_on_a_crops_folder_prints_pck_and_writes_the_curve(tmp_path):
+    from tests.keypoints.synthetic import synthetic_crops
+
+    (tmp_path / "images").mkdir()
+    with (tmp_path / "labels.jsonl").open("w") as fh:
+        for i, c in enumerate(synthetic_crops(12, seed=4)):
+            name = f"images/{i:06d}.jpg"
+            cv2.imwrite(str(tmp_path / name), c.image)
+            kp = [
+                [float(u), float(v), int(s)]
+                for (u, v), s in zip(c.keypoints, c.visibility, strict=True)
+            ]
+            fh.write(
+                json.dumps({"file": name, "class": c.cls, "box": c.box.tolist(), "keypoints": kp})
+                + "\n"
+            )
+    png = tmp_path / "curve.png"
+    out = _rsu("keypoints", "eval", str(tmp_path), "--plot", str(png), "--json")
+    doc = json.loads(out.stdout)
+    assert set(doc["graph"]["visible"]) == {"0.05", "0.1", "0.15"}
+    assert doc["graph"]["n_vehicles"] == 12
+    assert len(doc["graph"]["by_invisible"]) == 5
+    assert png.stat().st_size > 1000
+
+
+def test_shipped_model_exists():
+    assert DEFAULT_MODEL.is_file(), "keypoints/models/keypoints.onnx must ship with the code"
+
+
+def test_overlay_on_the_real_clip_writes_a_png(shared_data, tmp_path):
+    out = tmp_path / "overlay.png"
+    r = _rsu(
+        "keypoints",
+        "overlay",
+        str(shared_data / "clips" / "video03.avi"),
+        "--frames",
+        "200",
+        "--detector",
+        f"fastestdet:{shared_data / 'models' / 'FastestDet.onnx'}",
+        "--out",
+        str(out),
+    )
+    assert "vehicles on 1 frames" in r.stdout
+    img = cv2.imread(str(out))
+    assert img is not None and img.shape[0] >= 200 and img.shape[1] >= 200
