@@ -86,10 +86,16 @@ def _rot(psi: FloatArray) -> FloatArray:
 
 def _world_points(params: FloatArray, kp: FloatArray) -> FloatArray:
     """(M, 12, 3) world keypoints for params (M, 4) = (x, y, ψ, s) and templates (M, 12, 3)."""
-    rot = _rot(params[:, 2])
+    c = np.cos(params[:, 2])[:, None]
+    s = np.sin(params[:, 2])[:, None]
     scaled = kp * params[:, 3, None, None]
-    xy = np.einsum("mij,mkj->mki", rot, scaled[..., :2]) + params[:, None, :2]
-    return np.concatenate([xy, scaled[..., 2:3]], axis=-1)
+    xv, yv = scaled[..., 0], scaled[..., 1]
+    out = np.empty_like(scaled)
+    # vehicle→ground rotation of _rot(ψ), written out (einsum is slow for 2×2 blocks)
+    out[..., 0] = xv * s + yv * c + params[:, 0, None]
+    out[..., 1] = -xv * c + yv * s + params[:, 1, None]
+    out[..., 2] = scaled[..., 2]
+    return out
 
 
 def _residuals(
@@ -112,33 +118,46 @@ def _gauss_newton(
     camera: Camera,
     n_steps: int = _GN_STEPS,
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """Batched IRLS Gauss-Newton; returns params (M, 4), cost (M,), normal matrices (M, 4, 4)."""
+    """Batched IRLS Gauss-Newton; returns params (M, 4), cost (M,), normal matrices (M, 4, 4).
+
+    ``w0`` (M, 12) are the keypoint scores (0 = unused); the Huber weights are refreshed
+    from each iteration's residuals.
+    """
     steps = np.array([1e-4, 1e-4, 1e-5, 1e-5])
     p = params.copy()
-    w = w0.copy()
-    jtj = np.zeros((len(p), 4, 4))
+    m = len(p)
+    mask = (w0 > 0).astype(np.float64)
+    kp5, uv5, mask5 = np.tile(kp, (5, 1, 1)), np.tile(uv, (5, 1, 1)), np.tile(mask, (5, 1))
+    jtj = np.zeros((m, 4, 4))
+
+    def weights(raw: FloatArray) -> FloatArray:
+        # Score × Huber weight per keypoint (from its current residual), 1 for the prior.
+        norm = np.linalg.norm(raw[:, :-1].reshape(m, 12, 2), axis=-1)
+        w = w0 * np.sqrt(np.minimum(1.0, HUBER_PX / np.maximum(norm, 1e-12)))
+        return np.concatenate([np.repeat(w, 2, axis=1), np.ones((m, 1))], axis=1)
+
     for _ in range(n_steps):
-        r0 = _residuals(p, kp, uv, w, camera)
-        jac = np.empty((len(p), r0.shape[1], 4))
+        # Base and the four forward-difference points in one batched projection.
+        batch = np.tile(p, (5, 1))
         for k in range(4):
-            dp = p.copy()
-            dp[:, k] += steps[k]
-            jac[:, :, k] = (_residuals(dp, kp, uv, w, camera) - r0) / steps[k]
-        jtj = np.einsum("mri,mrj->mij", jac, jac) + 1e-9 * np.eye(4)
-        jtr = np.einsum("mri,mr->mi", jac, r0)
+            batch[(k + 1) * m:(k + 2) * m, k] += steps[k]
+        raw = _residuals(batch, kp5, uv5, mask5, camera).reshape(5, m, -1)
+        wv = weights(raw[0])
+        r0 = raw[0] * wv
+        jac = np.moveaxis((raw[1:] - raw[0]) * wv / steps[:, None, None], 0, -1)
+        jt = jac.transpose(0, 2, 1)
+        jtj = jt @ jac + 1e-9 * np.eye(4)
+        jtr = (jt @ r0[..., None])[..., 0]
         delta = -np.linalg.solve(jtj, jtr[..., None])[..., 0]
         delta[:, :2] = np.clip(delta[:, :2], -5.0, 5.0)
         delta[:, 2] = np.clip(delta[:, 2], -0.5, 0.5)
         delta[:, 3] = np.clip(delta[:, 3], -0.2, 0.2)
         p = p + delta
         p[:, 3] = np.clip(p[:, 3], 0.5, 2.0)
-        # Huber re-weighting on the per-keypoint residual norm.
-        res = _residuals(p, kp, uv, w0, camera)[:, :-1].reshape(len(p), 12, 2)
-        norm = np.linalg.norm(res / np.maximum(w0[..., None], 1e-12), axis=-1)
-        w = w0 * np.sqrt(np.minimum(1.0, HUBER_PX / np.maximum(norm, 1e-12)))
         if np.all(np.abs(delta[:, :2]) < 1e-4):
             break
-    cost = np.sum(_residuals(p, kp, uv, w, camera) ** 2, axis=1)
+    raw = _residuals(p, kp, uv, mask, camera)
+    cost = np.sum((raw * weights(raw)) ** 2, axis=1)
     return p, cost, jtj
 
 

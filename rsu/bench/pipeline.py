@@ -104,8 +104,14 @@ def _pipeline(path: Path, spec: str, camera: Any) -> dict[str, Any]:
             "udp": {"targets": [{"host": "127.0.0.1", "port": rx.getsockname()[1]}]},
             "storage": {"path": str(Path(tmp) / "edge.db"), "snapshot_every_s": 0},
         }, "bench")
+        counts = {"objects": 0, "keypoint_vehicles": 0}
+
+        def count(res: Any) -> None:
+            counts["objects"] += len(res.objects.objects)
+            counts["keypoint_vehicles"] += 0 if res.keypoints is None else len(res.keypoints)
+
         t0 = time.perf_counter()
-        with EdgeService(cfg, source=FileSource(path)) as svc:
+        with EdgeService(cfg, source=FileSource(path), on_result=count) as svc:
             n = svc.run()
             wall = time.perf_counter() - t0
             stage = dict(svc.pipeline.stage_ms)
@@ -120,6 +126,8 @@ def _pipeline(path: Path, spec: str, camera: Any) -> dict[str, Any]:
     return {
         "frames": n,
         "fps": n / wall,
+        "objects_per_frame": counts["objects"] / max(n, 1),
+        "keypoint_vehicles_per_frame": counts["keypoint_vehicles"] / max(n, 1),
         "stage_ms": stage,
         "latency_p99_ms": float(np.percentile(lat, 99)),
         "latency_beyond_inference_p99_ms": float(
@@ -159,7 +167,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
     rows = [{"stage": k, "ms": v} for k, v in res["pipeline"]["stage_ms"].items()]
     table = "\n".join([
         f"scene {res['scenario']} {res['image_size']}, detector {res['detector']}, "
-        f"~{res['vehicles_in_view_mean']} vehicles in view",
+        f"~{res['vehicles_in_view_mean']} vehicles in view, "
+        f"{res['pipeline']['objects_per_frame']:.1f} tracked objects and "
+        f"{res['pipeline']['keypoint_vehicles_per_frame']:.1f} keypoint crops per frame",
         f"decode+detect: {res['decode_detect']['fps']:.1f} fps; "
         f"pipeline: {res['pipeline']['fps']:.1f} fps; "
         f"ratio {res['ratio_pipeline_to_decode_detect']:.2f}",
