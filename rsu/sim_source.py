@@ -26,8 +26,9 @@ class SimSource(VideoSource):
         scenario: built-in name (``rsu simulate --list``) or a YAML path.
         seed: simulation seed.
         duration_s: simulated seconds to deliver (default: the scenario's duration).
-        start_ts: UTC epoch of simulation time 0 (default: now).
+        start_ts: UTC epoch of the first frame (default: now).
         realtime: follow the wall clock, skipping frames when the consumer is slow.
+        start_s: simulated time of the first frame (traffic has filled the road by then).
     """
 
     def __init__(
@@ -39,6 +40,7 @@ class SimSource(VideoSource):
         start_ts: float | None = None,
         on_event: EventCallback | None = None,
         realtime: bool = False,
+        start_s: float = 0.0,
     ) -> None:
         super().__init__(on_event)
         from rsu.sim.scenario import load_scenario
@@ -51,18 +53,23 @@ class SimSource(VideoSource):
         if duration_s is not None:
             if duration_s <= 0:
                 raise SourceError(f"sim duration must be positive, got {duration_s}")
-            sc = sc.model_copy(update={"duration": min(float(duration_s), sc.duration)})
+            sc = sc.model_copy(
+                update={"duration": min(float(start_s) + float(duration_s), sc.duration)}
+            )
         self.name = f"sim:{scenario}"
         self.sim = Simulation(sc, seed)
         self.fps = float(self.sim.fps)
         self.image_size = tuple(self.sim.size)
-        self.duration = float(sc.duration)
+        self.start_s = float(start_s)
+        self.duration = float(sc.duration) - self.start_s
+        if self.duration <= 0:
+            raise SourceError(f"sim:{scenario}: start_s {start_s} is past its end")
         self.start_ts = time.time() if start_ts is None else float(start_ts)
         self.realtime = realtime
         self.skipped = 0
 
     def __iter__(self) -> Iterator[Frame]:
-        times = self.sim.frame_times(self.duration)
+        times = self.sim.frame_times(self.duration, start=self.start_s)
         wall0 = time.monotonic()
         i = 0
         index = 0
@@ -79,6 +86,6 @@ class SimSource(VideoSource):
             t = float(times[i])
             img, truth = self.sim.render_at(t)
             self.stats.frames += 1
-            yield Frame(img, self.start_ts + t, index, truth)
+            yield Frame(img, self.start_ts + t - self.start_s, index, truth)
             index += 1
             i += 1
