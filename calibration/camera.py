@@ -33,7 +33,9 @@ _NEWTON_STEPS = 30
 _MIN_DEPTH = 1e-9
 
 
-def _points(a: ArrayLike, dim: int, name: str) -> FloatArray:
+def as_points(a: ArrayLike, dim: int, name: str) -> FloatArray:
+    """``a`` as an (N, dim) float array (a single point becomes (1, dim)); a wrong shape
+    raises CalibrationError naming ``name``."""
     arr = np.asarray(a, dtype=np.float64)
     if arr.ndim == 1 and arr.shape[0] == dim:
         arr = arr[None, :]
@@ -235,7 +237,7 @@ class Camera:
     # --- projection ---------------------------------------------------------------------
     def world_to_camera(self, points_w: ArrayLike) -> FloatArray:
         """(N, 3) world points → (N, 3) camera coordinates."""
-        pw = _points(points_w, 3, "points_w")
+        pw = as_points(points_w, 3, "points_w")
         return pw @ self.R.T + self.T
 
     def project(self, points_w: ArrayLike) -> FloatArray:
@@ -251,7 +253,7 @@ class Camera:
         return uv
 
     def _undistorted_offsets(self, uv: ArrayLike) -> FloatArray:
-        uv = _points(uv, 2, "pixels")
+        uv = as_points(uv, 2, "pixels")
         xd = np.column_stack([(uv[:, 0] - self.cx) / self.sx, uv[:, 1] - self.cy])
         return undistort_offsets(xd, self.k1)
 
@@ -262,7 +264,7 @@ class Camera:
 
     def distort_pixels(self, uv_undistorted: ArrayLike) -> FloatArray:
         """Inverse of :meth:`undistort_pixels`."""
-        uv = _points(uv_undistorted, 2, "pixels")
+        uv = as_points(uv_undistorted, 2, "pixels")
         xu = np.column_stack([(uv[:, 0] - self.cx) / self.sx, uv[:, 1] - self.cy])
         xd = distort_offsets(xu, self.k1)
         return np.column_stack([self.cx + self.sx * xd[:, 0], self.cy + xd[:, 1]])

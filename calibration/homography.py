@@ -41,7 +41,7 @@ from scipy.linalg import rq
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from calibration.camera import Camera, orthonormalize
+from calibration.camera import Camera, as_points, orthonormalize
 from calibration.errors import CalibrationError
 
 if TYPE_CHECKING:  # geo.py needs pyproj; this module stays numpy/scipy-only at import
@@ -67,20 +67,11 @@ _HORIZON_EPS = 1e-12
 # --------------------------------------------------------------------------------------
 # input checks and small helpers
 # --------------------------------------------------------------------------------------
-def _as_points(a: ArrayLike, dim: int, name: str) -> FloatArray:
-    arr = np.asarray(a, dtype=np.float64)
-    if arr.ndim == 1 and arr.shape[0] == dim:
-        arr = arr[None, :]
-    if arr.ndim != 2 or arr.shape[1] != dim:
-        raise CalibrationError(f"{name}: expected shape (N, {dim}), got {arr.shape}")
-    return arr
-
-
 def _check_pairs(
     image_uv: ArrayLike, world: ArrayLike, dim: int, world_name: str, minimum: int
 ) -> tuple[FloatArray, FloatArray]:
-    uv = _as_points(image_uv, 2, "image points")
-    xw = _as_points(world, dim, world_name)
+    uv = as_points(image_uv, 2, "image points")
+    xw = as_points(world, dim, world_name)
     if len(uv) != len(xw):
         raise CalibrationError(
             f"image points and {world_name}: need the same number of points, got {len(uv)} "
@@ -197,7 +188,7 @@ def ground_to_image(h: ArrayLike, ground_xy: ArrayLike) -> FloatArray:
     Rows are NaN for points at or behind the camera (w ≤ 0).
     """
     hm = np.asarray(h, dtype=np.float64)
-    xy = _as_points(ground_xy, 2, "ground points")
+    xy = as_points(ground_xy, 2, "ground points")
     uv, w = _apply(hm, xy)
     scale = np.linalg.norm(hm[2]) * (1.0 + np.linalg.norm(xy, axis=1))
     uv[~(w > _HORIZON_EPS * scale)] = np.nan
@@ -212,7 +203,7 @@ def image_to_ground(h: ArrayLike, image_uv: ArrayLike) -> FloatArray:
     its depth is 1/q₃, so the pixel sees the ground iff q₃ > 0.)
     """
     hm = np.asarray(h, dtype=np.float64)
-    uv = _as_points(image_uv, 2, "image points")
+    uv = as_points(image_uv, 2, "image points")
     hinv = np.linalg.inv(hm)
     q = _homogeneous(uv) @ hinv.T
     xy = q[:, :2] / np.where(q[:, 2] != 0, q[:, 2], np.nan)[:, None]
@@ -223,7 +214,7 @@ def image_to_ground(h: ArrayLike, image_uv: ArrayLike) -> FloatArray:
 def reprojection_errors(h: ArrayLike, image_uv: ArrayLike, ground_xy: ArrayLike) -> FloatArray:
     """(N,) pixel distances between ``image_uv`` and the ground points mapped through ``h``
     (inf for points the homography puts behind the camera)."""
-    uv = _as_points(image_uv, 2, "image points")
+    uv = as_points(image_uv, 2, "image points")
     pred = ground_to_image(h, ground_xy)
     err = np.linalg.norm(pred - uv, axis=1)
     return np.where(np.isfinite(err), err, np.inf)

@@ -46,6 +46,17 @@ class Detector(Protocol):
 
 DetectorFactory = Callable[..., Detector]
 
+#: COCO-80 class index → project class (person, bicycle, car, motorcycle, bus, truck), for
+#: the COCO-trained network detectors.
+COCO_TO_PROJECT: dict[int, str] = {
+    0: "pedestrian",
+    1: "bicycle",
+    2: "car",
+    3: "motorcycle",
+    5: "bus",
+    7: "truck",
+}
+
 # kind -> factory, or "module:function" imported on first use.
 _REGISTRY: dict[str, DetectorFactory | str] = {
     "motion": "rsu.detect.motion:create",
@@ -180,6 +191,24 @@ def onnx_session(path: str | os.PathLike[str], threads: int | None = None) -> An
         )
     except Exception as exc:  # onnxruntime raises its own untyped errors on bad files
         raise ModelError(f"cannot load ONNX model {path}: {exc}") from exc
+
+
+def check_detector_options(
+    score_threshold: float, nms_threshold: float, class_map: Any | None
+) -> dict[int, str]:
+    """Validate a network detector's thresholds and class map (detector class id → project
+    class name; default: COCO → project); returns the class map as a dict."""
+    from rsu.detections import CLASS_IDS
+
+    if not 0.0 <= score_threshold <= 1.0:
+        raise ConfigError(f"score_threshold must be in [0, 1], got {score_threshold}")
+    if not 0.0 < nms_threshold <= 1.0:
+        raise ConfigError(f"nms_threshold must be in (0, 1], got {nms_threshold}")
+    cmap = dict(COCO_TO_PROJECT if class_map is None else class_map)
+    bad = [v for v in cmap.values() if v not in CLASS_IDS]
+    if bad:
+        raise ConfigError(f"class_map names unknown classes {bad}; valid: {', '.join(CLASS_IDS)}")
+    return cmap
 
 
 def check_frame(frame: np.ndarray) -> None:

@@ -21,23 +21,20 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from rsu.detect.base import check_frame, nms, onnx_session
+from rsu.detect.base import (
+    COCO_TO_PROJECT,
+    check_detector_options,
+    check_frame,
+    nms,
+    onnx_session,
+)
 from rsu.detections import CLASS_IDS, Detections
-from rsu.errors import ConfigError, ModelError
+from rsu.errors import ModelError
 
 log = logging.getLogger(__name__)
 
 #: Environment variable naming the default FastestDet model file.
 ENV_VAR = "RSU_FASTESTDET_MODEL"
-#: COCO-80 class index → project class (person, bicycle, car, motorbike, bus, truck).
-COCO_TO_PROJECT: dict[int, str] = {
-    0: "pedestrian",
-    1: "bicycle",
-    2: "car",
-    3: "motorcycle",
-    5: "bus",
-    7: "truck",
-}
 INPUT_SIZE = 352
 
 
@@ -149,16 +146,7 @@ class FastestDetDetector:
         agnostic_nms: bool = True,
         threads: int | None = None,
     ) -> None:
-        if not 0.0 <= score_threshold <= 1.0:
-            raise ConfigError(f"score_threshold must be in [0, 1], got {score_threshold}")
-        if not 0.0 < nms_threshold <= 1.0:
-            raise ConfigError(f"nms_threshold must be in (0, 1], got {nms_threshold}")
-        cmap = dict(COCO_TO_PROJECT if class_map is None else class_map)
-        bad = [v for v in cmap.values() if v not in CLASS_IDS]
-        if bad:
-            raise ConfigError(
-                f"class_map names unknown classes {bad}; valid: {', '.join(CLASS_IDS)}"
-            )
+        cmap = check_detector_options(score_threshold, nms_threshold, class_map)
         self.model_path = resolve_model_path(model_path)
         self.session = onnx_session(self.model_path, threads)
         inp = self.session.get_inputs()[0]

@@ -21,21 +21,18 @@ from typing import Any
 import cv2
 import numpy as np
 
-from rsu.detect.base import check_frame, nms, onnx_session
+from rsu.detect.base import (
+    COCO_TO_PROJECT,
+    check_detector_options,
+    check_frame,
+    nms,
+    onnx_session,
+)
 from rsu.detections import CLASS_IDS, Detections
 from rsu.errors import ConfigError, ModelError
 
 log = logging.getLogger(__name__)
 
-#: COCO-80 index → project class: person, bicycle, car, motorcycle, bus, truck.
-COCO_TO_PROJECT: dict[int, str] = {
-    0: "pedestrian",
-    1: "bicycle",
-    2: "car",
-    3: "motorcycle",
-    5: "bus",
-    7: "truck",
-}
 PAD_VALUE = 114
 
 
@@ -160,16 +157,7 @@ class YoloDetector:
         threads: int | None = None,
         session: Any = None,
     ) -> None:
-        if not 0.0 <= score_threshold <= 1.0:
-            raise ConfigError(f"score_threshold must be in [0, 1], got {score_threshold}")
-        if not 0.0 < nms_threshold <= 1.0:
-            raise ConfigError(f"nms_threshold must be in (0, 1], got {nms_threshold}")
-        cmap = dict(COCO_TO_PROJECT if class_map is None else class_map)
-        bad = [v for v in cmap.values() if v not in CLASS_IDS]
-        if bad:
-            raise ConfigError(
-                f"class_map names unknown classes {bad}; valid: {', '.join(CLASS_IDS)}"
-            )
+        cmap = check_detector_options(score_threshold, nms_threshold, class_map)
         if session is None:
             if model_path is None:
                 raise ConfigError("the yolo detector needs a model: --detector yolo:PATH")
