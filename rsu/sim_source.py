@@ -75,7 +75,8 @@ class SimSource(VideoSource):
         index = 0
         while i < len(times) and not self._stop.is_set():
             if self.realtime:
-                behind = int((time.monotonic() - wall0) * self.fps)
+                # frames whose time has passed; never count past the end of the clip
+                behind = min(int((time.monotonic() - wall0) * self.fps), len(times))
                 if behind > i:
                     self.skipped += behind - i
                     i = behind
