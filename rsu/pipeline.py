@@ -31,7 +31,7 @@ from calibration.geo import GeoReference
 from calibration.selfcal import SelfCalibrator, VehicleObservation
 from calibration.templates import TEMPLATES, VEHICLE_CLASSES, load_templates
 from rsu.config import RsuConfig
-from rsu.detections import CLASS_NAMES, Detections
+from rsu.detections import Detections
 from rsu.localize import box_ground_points, localize
 from rsu.messages import (
     CalibrationMessage,
@@ -630,4 +630,4 @@ class EdgePipeline:
             self.selfcal.close()
 
 
-__all__ = ["CLASS_NAMES", "CameraState", "EdgePipeline", "FrameResult", "SelfCalWorker"]
+__all__ = ["CameraState", "EdgePipeline", "FrameResult", "SelfCalWorker"]
