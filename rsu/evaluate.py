@@ -9,10 +9,24 @@ then mapped to the truth id it matched most often. Figures:
   expressed in the true camera's scene frame (origin below the camera, y along the optical
   axis) — the frame the pipeline reports in;
 * speed MAE of objects whose track is at least ``settle_s`` old;
-* conflicts: a true conflict (minimum TTC < ``ttc_s``, or PET < ``pet_s``) counts as found
-  when a ttc/pedestrian (resp. pet) warning named the same pair within ``window_s`` of its
-  time. Precision: warned pairs whose true minimum TTC is below ``ttc_s + margin_s`` (or
-  PET below ``pet_s + margin_s``) over all warned pairs (of any kind).
+* conflicts: a true conflict (minimum TTC < ``ttc_s``, or PET < ``pet_s``) is a target when
+  it was observable: in some scored frame within ``window_s`` of its time both road users
+  were in the camera's view (a truth box) and — for TTC — their true TTC in that frame was
+  below ``ttc_s``. A conflict before the first frame or after the last, with a user the
+  camera did not see while it mattered, cannot be warned about by any camera; nor can a
+  pedestrian–pedestrian one, which the safety stage by design does not assess (its
+  warnings are vehicle–vehicle ``ttc``/``pet`` and vehicle–pedestrian ``pedestrian``).
+  Unobservable conflicts are counted apart. A target counts as found when a pair
+  warning (ttc, pedestrian or pet: the engine reports a pair once, TTC taking precedence)
+  named the same pair within ``window_s`` of its time. Precision: warned pairs whose
+  true minimum TTC is below ``ttc_s + margin_s`` (or PET below ``pet_s + margin_s``) over
+  all warned pairs (of any kind).
+
+  A warning's track ids are mapped to truth ids with that frame's matches (a track's
+  majority vote where it is unmatched in that frame), so an identity switch does not carry
+  a warning over to the wrong pair. A warning naming a track that never matched a road
+  user, or two tracks of the same road user, is a false warning: it counts as a warned pair
+  that is not a true conflict.
 """
 
 from __future__ import annotations
@@ -28,8 +42,24 @@ from scipy.optimize import linear_sum_assignment
 from calibration.camera import Camera, _yaw_matrix
 from rsu.detections import box_iou
 from rsu.pipeline import FrameResult
+from rsu.sim.truth import PEDESTRIAN_EXTENT_M, ttc_series
 
 _MIN_IOU = 0.3
+
+
+def _true_ttc(a: Any, b: Any) -> float:
+    """True constant-velocity box TTC (s) of two road-user truths now, as
+    :func:`rsu.sim.truth.min_ttc` measures it (pedestrians as 0.5 m squares)."""
+    def state(u: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float]:
+        h = float(u.heading)
+        v = float(u.speed) * np.array([[math.cos(h), math.sin(h)]])
+        if u.cls == "pedestrian":
+            ext = (PEDESTRIAN_EXTENT_M, PEDESTRIAN_EXTENT_M)
+        else:
+            ext = (float(u.length), float(u.width))
+        return np.asarray(u.xy, float).reshape(1, 2), np.array([h]), v, *ext
+
+    return float(ttc_series(*state(a), *state(b))[0])
 
 
 def scene_xy(true_camera: Camera, world_xy: np.ndarray) -> np.ndarray:
@@ -59,6 +89,14 @@ class Scorer:
     warned: dict[tuple[str, tuple[int, int]], list[float]] = field(
         default_factory=lambda: defaultdict(list)
     )
+    #: (kind, (truth id | None, truth id | None)) per warning, with the frame time; the ids
+    #: are the frame's matches (None: that track unmatched in that frame).
+    warned_frame: list[tuple[str, tuple[int, int], tuple[int | None, int | None], float]] = (
+        field(default_factory=list)
+    )
+    #: conflict keys (kind, sorted ids) seen observable so far (see the module docstring)
+    observable: set[tuple[str, tuple[int, int]]] = field(default_factory=set)
+    pedestrians: set[int] = field(default_factory=set)
     first_seen: dict[int, float] = field(default_factory=dict)
     t0: float | None = None
 
@@ -71,6 +109,8 @@ class Scorer:
             self.t0 = result.frame.ts - t_rel
         users = [u for u in truth.users if u.box is not None]
         self.truth_seen += len(users)
+        self.observe(t_rel, users)
+        frame_ids: dict[int, int] = {}
         n = len(result.objects.objects)
         if n and users:
             pred_boxes = np.asarray(result.detections.xyxy, float)
@@ -84,6 +124,7 @@ class Scorer:
                 obj = result.objects.objects[r]
                 u = users[c]
                 self.track_votes[obj.id][u.id] += 1
+                frame_ids[int(obj.id)] = int(u.id)
                 self.first_seen.setdefault(obj.id, t_rel)
                 if obj.x_m is None or obj.y_m is None:
                     continue
@@ -98,28 +139,57 @@ class Scorer:
                     kind = "pet" if w.kind == "pet" else "ttc" if w.kind in (
                         "ttc", "pedestrian") else None
                     if kind:
-                        pair = tuple(sorted(int(i) for i in w.objects))
-                        self.warned[(kind, pair)].append(t_rel)
+                        a, b = sorted(int(i) for i in w.objects)
+                        self.warned[(kind, (a, b))].append(t_rel)
+                        self.warned_frame.append(
+                            (kind, (a, b), (frame_ids.get(a), frame_ids.get(b)), t_rel)
+                        )
 
     def _truth_id(self, track_id: int) -> int | None:
         votes = self.track_votes.get(track_id)
         return votes.most_common(1)[0][0] if votes else None
 
+    def observe(self, t: float, users: list[Any]) -> None:
+        """Mark the conflicts observable in a frame at scenario time ``t`` s.
+
+        Args:
+            users: the road users in view (:class:`rsu.sim.truth.RoadUserTruth`: id, cls,
+                xy m, heading rad, speed m/s, length, width m), all in one frame of axes.
+        """
+        by_id = {int(u.id): u for u in users}
+        self.pedestrians.update(k for k, u in by_id.items() if u.cls == "pedestrian")
+        for c in self.conflicts:
+            a, b = (int(k) for k in c.ids)
+            key = (c.kind, (min(a, b), max(a, b)))
+            if key in self.observable or abs(float(c.t) - t) > self.window_s:
+                continue
+            ua, ub = by_id.get(a), by_id.get(b)
+            if ua is None or ub is None:
+                continue
+            if c.kind != "ttc" or _true_ttc(ua, ub) < self.ttc_s:
+                self.observable.add(key)
+
     def conflict_scores(self) -> dict[str, Any]:
-        """Recall over true TTC < ttc_s conflicts and precision over warned pairs."""
+        """Recall over observable true conflicts and precision over warned pairs."""
         truth_min: dict[tuple[str, tuple[int, int]], tuple[float, float]] = {}
         for c in self.conflicts:
             key = (c.kind, tuple(sorted(int(i) for i in c.ids)))
             if key not in truth_min or c.value_s < truth_min[key][0]:
                 truth_min[key] = (float(c.value_s), float(c.t))
+        # warning times per truth pair; unmappable warnings keyed by their tracks
         warned_truth: dict[tuple[int, int], list[float]] = defaultdict(list)
-        for (_kind, pair), times in self.warned.items():
-            a, b = (self._truth_id(p) for p in pair)
+        false_pairs: set[tuple[int, int]] = set()
+        for _kind, tracks, frame_truth, t in self.warned_frame:
+            a, b = (f if f is not None else self._truth_id(p)
+                    for f, p in zip(frame_truth, tracks, strict=True))
             if a is None or b is None or a == b:
+                false_pairs.add(tracks)
                 continue
-            warned_truth[(min(a, b), max(a, b))].extend(times)
-        targets = [k for k, (v, _) in truth_min.items()
-                   if (k[0] == "ttc" and v < self.ttc_s) or (k[0] == "pet" and v < self.pet_s)]
+            warned_truth[(min(a, b), max(a, b))].append(t)
+        limit = {"ttc": self.ttc_s, "pet": self.pet_s}
+        all_targets = [k for k, (v, _) in truth_min.items() if k[0] in limit and v < limit[k[0]]]
+        targets = [k for k in all_targets if k in self.observable
+                   and not (k[1][0] in self.pedestrians and k[1][1] in self.pedestrians)]
         found = sum(
             1 for key in targets
             if any(abs(t - truth_min[key][1]) <= self.window_s
@@ -131,12 +201,15 @@ class Scorer:
             v_pet = truth_min.get(("pet", pair), (math.inf, 0.0))[0]
             if v_ttc < self.ttc_s + self.margin_s or v_pet < self.pet_s + self.margin_s:
                 good += 1
+        n_warned = len(warned_truth) + len(false_pairs)
         return {
             "true_conflicts": len(targets),
+            "unobservable_conflicts": len(all_targets) - len(targets),
             "found": found,
             "recall": found / len(targets) if targets else None,
-            "warned_pairs": len(warned_truth),
-            "precision": good / len(warned_truth) if warned_truth else None,
+            "warned_pairs": n_warned,
+            "unmatched_warned_pairs": len(false_pairs),
+            "precision": good / n_warned if n_warned else None,
         }
 
     def calibration_errors(self, camera: Camera | None) -> dict[str, float | None]:

@@ -1,8 +1,11 @@
 """Configuration of the safety stage (pydantic v2, ``extra="forbid"``).
 
 Defaults follow the issue: TTC ≤ 3 s warning, ≤ 1.5 s critical; PET ≤ 1.5 s; pedestrian TTC
-≤ 3.0 s (seed 004); SSAM conflict angles 30° / 85°. Zones are given in metres with speed
-limits in km/h (as signed) and directions in degrees counter-clockwise from +x.
+≤ 3.0 s (seed 004); SSAM conflict angles 30° / 85°. TTC is constant-velocity by default, as
+the simulator's ground truth defines it; CA (seed 000) is a configuration option. The
+track-age, heading-hold, at-rest and confirmation settings make the warnings robust to a
+ground filter's noise. Zones are given in metres with speed limits in km/h (as signed) and
+directions in degrees counter-clockwise from +x.
 """
 
 from __future__ import annotations
@@ -58,9 +61,12 @@ class SafetyConfig(BaseModel):
 
     horizon_s: float = Field(5.0, gt=0, le=30, description="Prediction horizon, s.")
     motion_model: Literal["cv", "ca", "both"] = Field(
-        "ca",
-        description="Extrapolation for TTC/PET: constant velocity, constant acceleration "
-        "(seed 000), or both taking the earlier contact.",
+        "cv",
+        description="Extrapolation for TTC/PET: constant velocity (the classic TTC, "
+        "as rsu.sim.truth scores it), "
+        "constant acceleration (seed 000; the filter's noisy accelerations make spurious "
+        "contacts and hide real ones behind a predicted stop), or both taking the earlier "
+        "contact.",
     )
     stop_at_rest: bool = Field(
         True, description="Under CA a braking road user stops instead of reversing."
@@ -83,6 +89,15 @@ class SafetyConfig(BaseModel):
     pedestrian_critical_s: float = Field(
         1.5, gt=0, le=30, description="Vehicle–pedestrian TTC at or below: critical, s."
     )
+    ttc_velocity_margin_mps: float = Field(
+        0.3,
+        ge=0,
+        le=5,
+        description="A TTC warning needs a contact that is certain, within horizon_s, for "
+        "any error up to this in the pair's relative velocity, m/s (about the ground "
+        "filter's relative-velocity noise: a side-swipe of neighbours in adjacent lanes from "
+        "sideways noise is not one); the reported TTC is the plain one. 0: no check.",
+    )
     min_relative_speed_mps: float = Field(
         0.5,
         ge=0,
@@ -96,11 +111,48 @@ class SafetyConfig(BaseModel):
     crossing_min_deg: float = Field(
         85.0, ge=0, le=180, description="SSAM: travel directions further than this: crossing."
     )
+    pet_horizon_s: float = Field(
+        3.0,
+        gt=0,
+        le=30,
+        description="A predicted PET counts only when the second road user reaches the "
+        "conflict area within this, s (straight constant-speed paths further out miss the "
+        "turns and braking of an intersection); at most horizon_s.",
+    )
     pet_min_angle_deg: float = Field(
         10.0, ge=0, lt=90, description="Paths closer to parallel than this get no PET."
     )
     moving_speed_mps: float = Field(
         0.5, ge=0, le=10, description="Below this a road user has no direction of travel."
+    )
+    confirm_frames: int = Field(
+        3,
+        ge=1,
+        le=30,
+        description="A pair's TTC / PET warning is raised only once its condition has held "
+        "on this many consecutive frames (1: at once). Filters single-frame velocity spikes "
+        "of the ground filter.",
+    )
+    min_track_age_s: float = Field(
+        0.5,
+        ge=0,
+        le=10,
+        description="Road users seen for less than this take no part in TTC / PET warnings: "
+        "a new track's velocity has not settled, s.",
+    )
+    heading_hold_speed_mps: float = Field(
+        2.0,
+        ge=0,
+        le=20,
+        description="Below this speed a road user's box keeps the heading it last had at or "
+        "above it (a velocity direction at walking pace and below is noise), m/s; 0: never.",
+    )
+    rest_speed_mps: float = Field(
+        0.5,
+        ge=0,
+        le=10,
+        description="Slower than this a road user is predicted at rest for TTC / PET "
+        "(velocity and acceleration zero: what is left is filter noise), m/s; 0: never.",
     )
     validity_s: float = Field(
         1.0, gt=0, le=60, description="A warning is valid this long (valid_until = t + this)."
@@ -146,6 +198,10 @@ class SafetyConfig(BaseModel):
             raise ValueError("rear_end_max_deg must not exceed crossing_min_deg")
         if self.stopped_resume_speed_mps < self.stopped_speed_mps:
             raise ValueError("stopped_resume_speed_mps must be >= stopped_speed_mps")
+        if self.pet_horizon_s > self.horizon_s:
+            raise ValueError(
+                f"pet_horizon_s ({self.pet_horizon_s}) must not exceed horizon_s ({self.horizon_s})"
+            )
         longest = max(self.ttc_warning_s, self.ttc_info_s or 0.0, self.pedestrian_ttc_s)
         if self.horizon_s < longest:
             raise ValueError(f"horizon_s ({self.horizon_s}) is shorter than a TTC threshold")

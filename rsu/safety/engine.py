@@ -2,13 +2,23 @@
 
 Per frame :meth:`SafetyEngine.step`:
 
+0. the users are conditioned (:class:`rsu.safety.history.TrackMemory`): a vehicle slower
+   than ``heading_hold_speed_mps`` keeps the heading it had while moving and moves along
+   it, a user slower than ``rest_speed_mps`` is at rest (the filter's heading and velocity
+   of a slow user are noise);
 1. a cheap bound drops pairs that cannot touch within the horizon (distance minus the
    circumscribed radii against how far the two can move);
-2. exact box TTC (:func:`rsu.safety.ttc.ttc_boxes`) under CV and/or CA with stop-at-rest;
+2. exact box TTC (:func:`rsu.safety.ttc.ttc_boxes`) under CV (default) and/or CA with
+   stop-at-rest, and for pairs with a contact the time at which it is certain for any
+   relative-velocity error up to ``ttc_velocity_margin_mps``;
 3. vehicle pairs grade TTC into ``ttc`` warnings with their SSAM conflict type, plus seed
    002's advisory speed for a closing rear-end pair; vehicle–pedestrian pairs grade it into
-   ``pedestrian`` warnings (seed 004); pairs without a TTC warning are checked for a
-   predicted PET at the crossing of their paths (``pet``);
+   ``pedestrian`` warnings (seed 004) — in both cases only where the certain contact falls
+   within the horizon; pairs without a TTC warning are checked for a predicted PET at the
+   crossing of their paths, reached by both within ``pet_horizon_s`` (``pet``); a pair with
+   a user younger than ``min_track_age_s`` raises neither, and a pair's TTC / PET
+   condition must hold on ``confirm_frames`` consecutive frames before it is raised
+   (:class:`rsu.safety.history.Persistence`);
 4. zone rules per vehicle: ``speeding``, ``wrong_way``, ``stopped`` in a live lane;
 5. repeats of a still-valid warning are dropped (:class:`rsu.safety.warnings.Deduplicator`).
 
@@ -30,6 +40,7 @@ from rsu.errors import InputError
 from rsu.safety.advisory import advisory_speed, closing_speed, rear_end_roles
 from rsu.safety.config import SafetyConfig
 from rsu.safety.conflict import REAR_END, conflict_type
+from rsu.safety.history import Persistence, TrackMemory
 from rsu.safety.pedestrian import pedestrian_pairs, pedestrian_vehicle_pairs
 from rsu.safety.pet import predicted_pet
 from rsu.safety.rules import RuleParams, ZoneRules
@@ -52,6 +63,9 @@ class PairAssessment:
     Attributes:
         i, j: (M,) row indices of the pairs (i < j).
         ttc_s: (M,) s, box TTC (inf: no contact within the horizon, or not evaluated).
+        ttc_certain_s: (M,) s, the same with ``ttc_velocity_margin_mps``: first time the
+            contact holds for any relative-velocity error up to the margin (inf: none
+            within the horizon; equals ``ttc_s`` with a zero margin).
         pet_s: (M,) s, predicted PET (NaN: none).
         conflict: (M,) str, SSAM conflict type from the travel directions.
         contact_xy: (M, 2) m, predicted contact point (TTC) or conflict-area centre (PET),
@@ -63,6 +77,7 @@ class PairAssessment:
     i: IntArray
     j: IntArray
     ttc_s: FloatArray
+    ttc_certain_s: FloatArray
     pet_s: FloatArray
     conflict: npt.NDArray[np.str_]
     contact_xy: FloatArray
@@ -157,12 +172,17 @@ class SafetyEngine:
             ),
         )
         self.dedup = Deduplicator()
+        self.memory = TrackMemory(c.heading_hold_speed_mps, c.rest_speed_mps)
+        self.persistence = Persistence()
         self.last: PairAssessment | None = None
 
     def reset(self) -> None:
-        """Forget de-duplication and stopped clocks (e.g. after a source restart)."""
+        """Forget de-duplication, stopped clocks, track ages, held headings and pending
+        confirmations (e.g. after a source restart)."""
         self.dedup.reset()
         self.rules.reset()
+        self.memory.reset()
+        self.persistence.reset()
         self.last = None
 
     # -- measures --------------------------------------------------------------------------
@@ -183,6 +203,7 @@ class SafetyEngine:
         )
         m = i.size
         ttc = np.full(m, np.inf)
+        certain = np.full(m, np.inf)
         models = {"cv": ("cv",), "ca": ("ca",), "both": ("cv", "ca")}[c.motion_model]
         model_of_ttc = np.full(m, models[0], dtype="<U2")
         pet = np.full(m, np.nan)
@@ -199,6 +220,23 @@ class SafetyEngine:
                 sub = np.minimum(sub, t)
             ttc[ttc_ok] = sub
             model_of_ttc[ttc_ok] = sub_model
+            certain[ttc_ok] = sub
+            if c.ttc_velocity_margin_mps > 0.0:
+                # only pairs with a contact can have a certain one
+                hit_rows = np.nonzero(ttc_ok)[0][np.isfinite(sub)]
+                sure = np.full(hit_rows.size, np.inf)
+                for model in models:
+                    t = ttc_boxes(
+                        users,
+                        i[hit_rows],
+                        j[hit_rows],
+                        model=model,
+                        horizon_s=c.horizon_s,
+                        stop_at_rest=c.stop_at_rest,
+                        velocity_margin_mps=c.ttc_velocity_margin_mps,
+                    )
+                    sure = np.minimum(sure, t)
+                certain[hit_rows] = sure
             for model in models:
                 res = predicted_pet(
                     users,
@@ -208,7 +246,7 @@ class SafetyEngine:
                     min_speed_mps=c.moving_speed_mps,
                     min_angle_deg=c.pet_min_angle_deg,
                 )
-                in_time = res.t_arrive_s <= c.horizon_s
+                in_time = res.t_arrive_s <= c.pet_horizon_s
                 better = in_time & ~(res.pet_s >= pet)  # NaN-aware: take where pet is NaN
                 pet = np.where(better, res.pet_s, pet)
                 pet_xy = np.where(better[:, None], res.point, pet_xy)
@@ -248,6 +286,7 @@ class SafetyEngine:
             i=i,
             j=j,
             ttc_s=ttc,
+            ttc_certain_s=certain,
             pet_s=pet,
             conflict=conflict,
             contact_xy=contact,
@@ -259,10 +298,18 @@ class SafetyEngine:
     # -- warnings --------------------------------------------------------------------------
 
     def step(self, users: RoadUsers, t: float) -> list[SafetyWarning]:
-        """Warnings raised at frame time ``t`` s (new, renewed after expiry, or escalated)."""
+        """Warnings raised at frame time ``t`` s (new, renewed after expiry, or escalated).
+
+        Stateful: call once per frame, in time order, with the users' track ids stable
+        across frames (ages, held headings and confirmations are kept per id).
+        """
         if not math.isfinite(t):
             raise InputError(f"SafetyEngine.step: frame time must be finite, got {t}")
+        if not isinstance(users, RoadUsers):
+            raise InputError(f"SafetyEngine: expected RoadUsers, got {type(users).__name__}")
         c = self.config
+        rule_users = users
+        users, age = self.memory.update(users, t)
         a = self.assess(users)
         self.last = a
         valid_until = t + c.validity_s
@@ -276,7 +323,20 @@ class SafetyEngine:
             grade(a.ttc_s, c.ttc_warning_s, c.ttc_critical_s, c.ttc_info_s),
         )
         sev_ttc[slow_relative] = ""
+        # a contact that only the velocities' noise brings about is no contact
+        sev_ttc[~np.isfinite(a.ttc_certain_s)] = ""
         sev_pet = grade(a.pet_s, c.pet_warning_s, c.pet_critical_s)
+        # velocities of new tracks have not settled: their pairs predict phantom contacts
+        settled = (age[a.i] >= c.min_track_age_s) & (age[a.j] >= c.min_track_age_s)
+        sev_ttc[~settled] = ""
+        sev_pet[~settled] = ""
+        # a condition counts once it has held on confirm_frames consecutive frames
+        pair_ids = list(zip(ids[a.i].tolist(), ids[a.j].tolist(), strict=True))
+        has_ttc, has_pet = np.nonzero(sev_ttc != "")[0], np.nonzero(sev_pet != "")[0]
+        keys = [("ttc", pair_ids[k]) for k in has_ttc] + [("pet", pair_ids[k]) for k in has_pet]
+        ok = self.persistence.confirmed(keys, c.confirm_frames)
+        sev_ttc[has_ttc[~ok[: has_ttc.size]]] = ""
+        sev_pet[has_pet[~ok[has_ttc.size :]]] = ""
         sev_pet[sev_ttc != ""] = ""  # a pair warns once: TTC, else PET
 
         rear = (a.conflict == REAR_END) & (sev_ttc != "") & ~ped
@@ -305,7 +365,7 @@ class SafetyEngine:
                 }
             )
             where.append(a.contact_xy[k])
-        for hit in self.rules.step(users, t):
+        for hit in self.rules.step(rule_users, t):
             raw.append(
                 {
                     "kind": hit.kind,

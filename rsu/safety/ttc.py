@@ -25,6 +25,11 @@ separating-axis theorem the overlap condition is ``|n_k · d(t)| ≤ h_k`` for t
 one of the (at most 16) roots of ``n_k · d(t) = ±h_k``: the smallest root at which all four
 conditions hold is the exact first contact time (no time stepping, no iteration).
 
+With a velocity margin δ (``ttc_boxes(..., velocity_margin_mps=δ)``) the half-widths shrink
+as ``h_k − δ t``: the Minkowski sum eroded by a disc of radius δ t, so the root is the first
+instant at which contact holds for *any* relative-velocity error up to δ — still exact, the
+roots of ``n_k · d(t) = ±(h_k − δ t)`` are quadratics again.
+
 Motion model under CA: a road user whose acceleration opposes its velocity (``v·a < 0``)
 brakes; rather than let it reverse (what a constant acceleration would predict), it follows
 CA until ``t_stop = −(v·a)/|a|²`` — the instant its speed stops falling, exactly zero when
@@ -253,33 +258,39 @@ def first_contact_slabs(
     c1: FloatArray,
     c2: FloatArray,
     duration: FloatArray,
+    shrink_mps: FloatArray | float = 0.0,
 ) -> FloatArray:
     """First τ in [0, duration] at which ``d(τ) = c0 + c1 τ + c2 τ²`` is inside all slabs.
 
     Args:
-        normals: (M, K, 2) unit slab normals; half: (M, K) m slab half-widths.
+        normals: (M, K, 2) unit slab normals; half: (M, K) m slab half-widths at τ = 0.
         c0, c1, c2: (M, 2) polynomial coefficients of the centre offset (m, m/s, m/s²).
         duration: (M,) s, length of the interval.
+        shrink_mps: (M,) or scalar m/s ≥ 0, the half-widths shrink as ``h_k − shrink τ``
+            (see :func:`ttc_boxes`' ``velocity_margin_mps``); 0: fixed slabs.
 
     Returns:
         (M,) s, first contact time τ, inf where none in the interval. Exact: candidates are
-        τ = 0 and the roots of ``n_k · d(τ) = ±h_k``; the first candidate satisfying every
-        slab is the first contact (the inside set is closed, so contact starts on a root).
+        τ = 0 and the roots of ``n_k · d(τ) = ±(h_k − shrink τ)``; the first candidate
+        satisfying every slab is the first contact (the inside set is closed, so contact
+        starts on a root).
     """
     q0 = np.einsum("mkd,md->mk", normals, c0)
     q1 = np.einsum("mkd,md->mk", normals, c1)
     q2 = np.einsum("mkd,md->mk", normals, c2)
+    rate = np.broadcast_to(np.asarray(shrink_mps, dtype=np.float64), q0.shape[:1])[:, None]
     inside0 = np.all(np.abs(q0) <= half + _SLAB_TOL_M, axis=1)
-    # one quadratic per axis and sign: n_k·d(τ) = +h_k and = −h_k
+    # one quadratic per axis and sign: n_k·d(τ) = +(h_k − rate τ) and = −(h_k − rate τ)
     roots = quadratic_roots(
         np.concatenate([q2, q2], axis=1),
-        np.concatenate([q1, q1], axis=1),
+        np.concatenate([q1 + rate, q1 - rate], axis=1),
         np.concatenate([q0 - half, q0 + half], axis=1),
     ).reshape(q0.shape[0], -1)  # (M, 4K)
     cand_ok = (roots >= 0.0) & (roots <= duration[:, None])  # NaN compares False
     tau = np.where(cand_ok, roots, 0.0)[:, :, None]
     q = q0[:, None, :] + tau * (q1[:, None, :] + tau * q2[:, None, :])  # (M, 4K, K)
-    inside = (np.abs(q) <= half[:, None, :] + _SLAB_TOL_M).all(axis=2) & cand_ok
+    h = half[:, None, :] - rate[:, :, None] * tau
+    inside = (np.abs(q) <= h + _SLAB_TOL_M).all(axis=2) & cand_ok
     first = np.where(inside, roots, np.inf).min(axis=1)
     return np.where(inside0, 0.0, first)
 
@@ -380,6 +391,7 @@ def ttc_boxes(
     model: MotionModel = "ca",
     horizon_s: float = 10.0,
     stop_at_rest: bool = True,
+    velocity_margin_mps: float = 0.0,
 ) -> FloatArray:
     """Exact first-contact time of pairs of oriented boxes.
 
@@ -389,12 +401,24 @@ def ttc_boxes(
         model: "cv" ignores accelerations; "ca" uses them (seed 000).
         horizon_s: s, contacts later than this are reported as inf.
         stop_at_rest: under "ca", a braking user stops instead of reversing.
+        velocity_margin_mps: m/s ≥ 0, δ. With δ > 0 the result is the first time at which
+            the boxes overlap *whatever* error up to δ the relative velocity has: an error e
+            moves the offset by e t, so contact is certain when d(t) lies in the Minkowski
+            sum eroded by a disc of radius δ t — for a convex polygon, every edge moved in
+            by δ t, i.e. the slabs ``|n_k · d(t)| ≤ h_k − δ t``. A contact that needs the
+            velocities to be exact to better than δ (a side-swipe from a few tenths of a
+            m/s of sideways filter noise) comes later or not at all; a head-on closing at
+            speed c is delayed by only the factor c / (c − δ). 0: the plain TTC.
 
     Returns:
         (M,) s, time of first contact in [0, horizon_s]; 0 if the boxes overlap now; inf if
         none within the horizon.
     """
     i, j = check_pairs(users, i, j)
+    if not (np.isfinite(velocity_margin_mps) and velocity_margin_mps >= 0.0):
+        raise InputError(
+            f"ttc_boxes: velocity_margin_mps must be finite and >= 0, got {velocity_margin_mps}"
+        )
     if i.size == 0:
         return np.zeros(0)
     r = circumradius(users)
@@ -415,7 +439,11 @@ def ttc_boxes(
     # all pieces of all pairs in one vectorised call; the earliest contact wins
     normals, half = minkowski_slabs(users, i[idx], j[idx])
     dur, c0, c1, c2 = (np.concatenate(x) for x in zip(*parts, strict=True))
-    t = np.concatenate(starts) + first_contact_slabs(normals, half, c0, c1, c2, dur)
+    t0 = np.concatenate(starts)
+    # a piece starting at t0 sees slabs already shrunk by δ t0 (the margin grows with the
+    # time from now, not from the start of the piece)
+    half = half - velocity_margin_mps * t0[:, None]
+    t = t0 + first_contact_slabs(normals, half, c0, c1, c2, dur, velocity_margin_mps)
     np.minimum.at(out, idx, t)
     return out
 

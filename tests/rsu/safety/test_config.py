@@ -19,6 +19,14 @@ def test_defaults() -> None:
         3.0,
     )
     assert (c.rear_end_max_deg, c.crossing_min_deg) == (30.0, 85.0)
+    # noise robustness (measured on the simulator with truth inputs, see the engine docs)
+    assert c.motion_model == "cv"
+    assert (c.confirm_frames, c.min_track_age_s, c.pet_horizon_s) == (3, 0.5, 3.0)
+    assert (c.heading_hold_speed_mps, c.rest_speed_mps, c.ttc_velocity_margin_mps) == (
+        2.0,
+        0.5,
+        0.3,
+    )
 
 
 @pytest.mark.parametrize(
@@ -29,6 +37,9 @@ def test_defaults() -> None:
         ({"horizon_s": 2.0}, "horizon_s"),
         ({"bogus": 1}, "bogus"),
         ({"stopped_resume_speed_mps": 0.1}, "stopped_resume_speed_mps"),
+        ({"confirm_frames": 0}, "confirm_frames"),
+        ({"ttc_velocity_margin_mps": -0.1}, "ttc_velocity_margin_mps"),
+        ({"pet_horizon_s": 6.0}, "pet_horizon_s"),
         ({"zones": [{"name": "a", "polygon": [[0, 0], [1, 0]]}]}, "polygon"),
         ({"zones": [{"name": "a", "polygon": [[0, 0], [1, 0], [0, 1]], "speed": 3}]}, "speed"),
     ],

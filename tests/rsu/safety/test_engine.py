@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -11,6 +13,14 @@ from rsu.safety.engine import SafetyEngine, candidate_pairs
 from rsu.safety.pet import predicted_pet
 from rsu.safety.state import RoadUsers
 from rsu.safety.ttc import ttc_boxes
+
+#: Single-frame semantics for hand-built scenes: no track-age gate, no confirmation.
+INSTANT = {"confirm_frames": 1, "min_track_age_s": 0.0}
+
+
+def engine(**changes: object) -> SafetyEngine:
+    """An engine that warns on the first frame it sees (``INSTANT`` plus ``changes``)."""
+    return SafetyEngine(SafetyConfig(**{**INSTANT, **changes}))
 
 
 def scene(rows: list[dict]) -> RoadUsers:
@@ -37,7 +47,7 @@ def rear_end(gap_centres: float) -> RoadUsers:
 @pytest.mark.parametrize(("gap", "severity"), [(30.0, None), (20.0, "warning"), (14.0, "critical")])
 def test_rear_end_ttc_grades_and_advisory(gap: float, severity: str | None) -> None:
     # gap 30: TTC 3.19 s (none); 20: 1.94 s (warning); 14: 1.19 s (critical)
-    out = SafetyEngine().step(rear_end(gap), 100.0)
+    out = engine().step(rear_end(gap), 100.0)
     if severity is None:
         assert out == []
         return
@@ -55,7 +65,7 @@ def test_pedestrian_envelope_3s() -> None:
     # car at 10 m/s towards a pedestrian standing in the lane; gap = d − 2.25 − 0.25
     def run(d: float) -> list:
         u = scene([{"id": 1, "v": (10.0, 0)}, {"id": 9, "cls": "pedestrian", "xy": (d, 0)}])
-        return SafetyEngine().step(u, 0.0)
+        return engine().step(u, 0.0)
 
     (w,) = run(31.5)  # TTC 2.9 s
     assert (w.kind, w.severity, w.objects) == ("pedestrian", "warning", (1, 9))
@@ -72,7 +82,7 @@ def test_crossing_pet_warning() -> None:
             {"id": 2, "xy": (0, -30), "v": (0, 10.0), "h": np.pi / 2, "L": 4, "W": 2},
         ]
     )
-    (w,) = SafetyEngine(SafetyConfig(motion_model="cv")).step(u, 0.0)
+    (w,) = engine(motion_model="cv").step(u, 0.0)
     assert (w.kind, w.severity, w.conflict) == ("pet", "warning", "crossing")
     assert w.pet_s == pytest.approx(0.4) and w.ttc_s is None
     assert (w.x_m, w.y_m) == pytest.approx((0.0, 0.0))
@@ -88,21 +98,21 @@ def test_queue_with_touching_boxes_is_quiet() -> None:
             {"cls": "pedestrian", "xy": (2, 1.2)},
         ]
     )
-    assert SafetyEngine().step(u, 0.0) == []
+    assert engine().step(u, 0.0) == []
 
 
 def test_geo_converter_fills_lat_lon() -> None:
     def geo(xy: np.ndarray) -> np.ndarray:
         return np.c_[48.0 + xy[:, 1] * 1e-5, 11.0 + xy[:, 0] * 1e-5]
 
-    (w,) = SafetyEngine(geo=geo).step(rear_end(20.0), 0.0)
+    (w,) = SafetyEngine(SafetyConfig(**INSTANT), geo=geo).step(rear_end(20.0), 0.0)
     assert w.lat == pytest.approx(48.0) and w.lon == pytest.approx(11.0 + w.x_m * 1e-5)
     with pytest.raises(InputError, match="geo-converter"):
-        SafetyEngine(geo=lambda xy: xy[:, :1]).step(rear_end(20.0), 0.0)
+        SafetyEngine(SafetyConfig(**INSTANT), geo=lambda xy: xy[:, :1]).step(rear_end(20.0), 0.0)
 
 
 def test_dedup_across_frames() -> None:
-    e = SafetyEngine()
+    e = engine()
     assert len(e.step(rear_end(20.0), 0.0)) == 1
     assert e.step(rear_end(19.2), 0.1) == []  # same warning, still valid
     assert e.step(rear_end(14.0), 0.2)[0].severity == "critical"  # escalated
@@ -155,7 +165,7 @@ def test_motion_models() -> None:
         a = SafetyEngine(SafetyConfig(motion_model=model)).assess(u)
         assert a.ttc_s[0] == pytest.approx(expected)
     # at contact the follower closes at 10 m/s on the stopped leader
-    assert SafetyEngine().assess(u).rel_speed_mps[0] == pytest.approx(10.0)
+    assert engine(motion_model="ca").assess(u).rel_speed_mps[0] == pytest.approx(10.0)
 
 
 def test_prefilter_loses_nothing() -> None:
@@ -191,7 +201,7 @@ def test_prefilter_loses_nothing() -> None:
                 assert key in kept
         assert len(kept) < i.size  # the bound drops something on a 80 m scene
         # and the engine reports the same TTCs as the exhaustive computation
-        a = SafetyEngine().assess(u)
+        a = engine(motion_model="ca").assess(u)
         lookup = dict(zip(zip(i.tolist(), j.tolist(), strict=True), full.tolist(), strict=True))
         np.testing.assert_allclose(a.ttc_s, [lookup[(p, q)] for p, q in zip(a.i, a.j, strict=True)])
 
@@ -203,3 +213,122 @@ def test_bad_input() -> None:
         e.step({"xy": []}, 0.0)  # type: ignore[arg-type]
     with pytest.raises(InputError, match="finite"):
         e.step(rear_end(20.0), float("nan"))
+
+
+def test_default_motion_model_is_cv() -> None:
+    # the issue's TTC (and the simulator's truth) is constant-velocity: a braking leader
+    # (test_motion_models) gives no CV contact, CA stays available by configuration
+    u = scene(
+        [
+            {"id": 1, "v": (10.0, 0), "L": 4, "W": 2},
+            {"id": 2, "xy": (20.0, 0), "v": (10.0, 0), "a": (-5.0, 0), "L": 4, "W": 2},
+        ]
+    )
+    assert SafetyConfig().motion_model == "cv"
+    assert engine().assess(u).ttc_s[0] == np.inf
+    assert engine(motion_model="ca").assess(u).ttc_s[0] == pytest.approx(2.6)
+
+
+def test_warning_needs_confirm_frames_consecutive_frames() -> None:
+    e = engine(confirm_frames=3)
+    dt = 1.0 / 30.0
+    # TTC 1.94 s on frames 0 and 1, then a frame with no conflict (gap 30 m: TTC 3.19 s)
+    assert e.step(rear_end(20.0), 0.0) == []
+    assert e.step(rear_end(20.0), dt) == []
+    assert e.step(rear_end(30.0), 2 * dt) == []
+    # the run starts again: warned on the third consecutive frame, not before
+    assert e.step(rear_end(20.0), 3 * dt) == []
+    assert e.step(rear_end(20.0), 4 * dt) == []
+    (w,) = e.step(rear_end(20.0), 5 * dt)
+    assert (w.kind, w.severity, w.t) == ("ttc", "warning", pytest.approx(5 * dt))
+
+
+def test_new_tracks_raise_no_pair_warning() -> None:
+    e = engine(min_track_age_s=0.5)
+    assert e.step(rear_end(20.0), 10.0) == []  # both first seen now
+    assert e.step(rear_end(20.0), 10.4) == []  # 0.4 s old
+    (w,) = e.step(rear_end(20.0), 10.5)  # 0.5 s: settled
+    assert w.objects == (1, 2)
+    # a newcomer (id 3) behind the follower: its pair waits for its own age
+    u = scene(
+        [
+            {"id": 1, "v": (20.0, 0)},
+            {"id": 2, "xy": (20.0, 0), "v": (12.0, 0)},
+            {"id": 3, "xy": (-20.0, 0), "v": (28.0, 0)},  # TTC (20 − 4.5) / 8 = 1.94 s
+        ]
+    )
+    out = e.step(u, 10.6)
+    assert all(3 not in w.objects for w in out)
+    assert any(w.objects == (1, 3) for w in e.step(u, 11.1))
+
+
+def side_by_side(h_a: float, h_b: float, v_a: tuple, v_b: tuple, x: float) -> RoadUsers:
+    # two cars in adjacent lanes 3.4 m apart (centre to centre), 4.5 m × 1.8 m
+    return scene(
+        [
+            {"id": 1, "xy": (x, 0.0), "v": v_a, "h": h_a},
+            {"id": 2, "xy": (x, 3.4), "v": v_b, "h": h_b},
+        ]
+    )
+
+
+def test_stopped_neighbours_with_spinning_heading_are_quiet() -> None:
+    # both drove east at 5 m/s, then stop side by side; the filter's heading of a car at
+    # 0.59 m/s is noise (70° and −110°). Boxes turned by 70° reach 0.5 (4.5 sin 70° +
+    # 1.8 cos 70°) = 2.42 m across the lane, so they overlap (TTC 0) and the velocity noise
+    # (relative 1.17 m/s) passes the relative-speed gate.
+    h = math.radians(70.0)
+    va = (0.2, 0.55)
+    vb = (-0.2, -0.55)
+    for hold, warned in ((0.0, True), (2.0, False)):
+        e = engine(heading_hold_speed_mps=hold)
+        assert e.step(side_by_side(0.0, 0.0, (5.0, 0.0), (5.0, 0.0), 0.0), 0.0) == []
+        out = e.step(side_by_side(h, h - math.pi, va, vb, 5.0), 1.0)
+        if warned:
+            (w,) = out
+            assert (w.kind, w.ttc_s) == ("ttc", 0.0)
+        else:
+            # boxes back at 0 rad (1.6 m apart) and moving along their axes: ±0.2 m/s
+            assert out == []
+            assert e.last is not None and e.last.ttc_s.tolist() == [np.inf]
+
+
+def test_creeping_at_rest_is_not_extrapolated() -> None:
+    # a queued car 8 m behind a stopped one, with filter noise 0.3 m/s and 1.5 m/s²: CA
+    # closes the 3.5 m gap in 0.3 t + 0.75 t² = 3.5 → t = 1.97 s; at rest: no contact
+    u = scene([{"id": 1, "v": (0.3, 0.0), "a": (1.5, 0.0)}, {"id": 2, "xy": (8.0, 0.0)}])
+    t = (-0.3 + math.sqrt(0.09 + 4 * 0.75 * 3.5)) / 1.5
+    (w,) = engine(motion_model="ca", rest_speed_mps=0.0).step(u, 0.0)
+    assert w.ttc_s == pytest.approx(t, abs=1e-6)
+    assert engine(motion_model="ca").step(u, 0.0) == []
+
+
+def test_pet_horizon() -> None:
+    # test_crossing_pet_warning moved back 10 m each: B's front reaches the area after
+    # (40 − 1 − 2) / 10 = 3.7 s, beyond the default pet_horizon_s of 3 s
+    u = scene(
+        [
+            {"id": 1, "xy": (-30, 0), "v": (10.0, 0), "L": 4, "W": 2},
+            {"id": 2, "xy": (0, -40), "v": (0, 10.0), "h": np.pi / 2, "L": 4, "W": 2},
+        ]
+    )
+    assert engine().step(u, 0.0) == []
+    (w,) = engine(pet_horizon_s=4.0).step(u, 0.0)
+    assert (w.kind, w.pet_s) == ("pet", pytest.approx(0.4))
+
+
+def test_sideways_noise_is_no_contact() -> None:
+    # neighbours in adjacent lanes 3.4 m apart, B drifting over at 0.6 m/s (filter noise):
+    # plain TTC 1.6 / 0.6 = 2.67 s (4.5 × 1.8 boxes). Certain for any relative-velocity
+    # error up to 0.3 m/s only when 3.4 − 0.6t ≤ 1.8 − 0.3t, at 5.3 s: beyond the 5 s
+    # horizon, so no warning
+    u = scene([{"id": 1, "v": (10.0, 0)}, {"id": 2, "xy": (0.0, 3.4), "v": (10.0, -0.6)}])
+    (w,) = engine(ttc_velocity_margin_mps=0.0).step(u, 0.0)
+    assert w.ttc_s == pytest.approx(1.6 / 0.6)
+    e = engine(ttc_velocity_margin_mps=0.3)
+    assert e.step(u, 0.0) == []
+    assert e.last is not None and e.last.ttc_s[0] == pytest.approx(1.6 / 0.6)
+    assert e.last.ttc_certain_s[0] == np.inf
+    # a rear-end approach keeps its warning, and reports the plain TTC
+    (w,) = engine(ttc_velocity_margin_mps=0.3).step(rear_end(20.0), 0.0)
+    assert w.ttc_s == pytest.approx((20.0 - 4.5) / 8.0)

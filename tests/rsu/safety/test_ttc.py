@@ -160,6 +160,40 @@ def test_boxes_overlapping_now_and_horizon() -> None:
     assert ttc_boxes(u, [0], [2], model="cv", horizon_s=10.0)[0] == pytest.approx(9.6)
 
 
+def test_boxes_velocity_margin_hand_worked() -> None:
+    # Contact certain for any relative-velocity error up to δ: slabs |n·d(t)| ≤ h − δ t.
+    # Rear-end, 4 m boxes, follower 20 m/s, leader 20 m ahead at 12 m/s: plain TTC
+    # (20 − 4) / 8 = 2 s; with δ = 0.5: 20 − 8t = 4 − 0.5t → t = 16 / 7.5 (lateral slab
+    # |0| ≤ 2 − 0.5t still holds then)
+    rear = users_of([{"v": (20.0, 0)}, {"xy": (20.0, 0), "v": (12.0, 0)}])
+    assert ttc_boxes(rear, [0], [1], model="cv")[0] == pytest.approx(2.0)
+    got = ttc_boxes(rear, [0], [1], model="cv", velocity_margin_mps=0.5)[0]
+    assert got == pytest.approx(16 / 7.5)
+    # side by side 3.4 m apart (lateral half-widths 1 + 1), B drifting over at 0.8 m/s:
+    # plain 1.4 / 0.8 = 1.75 s; with δ = 0.3: 3.4 − 0.8t = 2 − 0.3t → t = 2.8 s
+    side = users_of([{"v": (10.0, 0)}, {"xy": (0.0, 3.4), "v": (10.0, -0.8)}])
+    assert ttc_boxes(side, [0], [1], model="cv")[0] == pytest.approx(1.75)
+    assert ttc_boxes(side, [0], [1], model="cv", velocity_margin_mps=0.3)[0] == pytest.approx(2.8)
+    kw = {"model": "cv", "velocity_margin_mps": 0.3, "horizon_s": 2.5}
+    assert ttc_boxes(side, [0], [1], **kw)[0] == np.inf  # type: ignore[arg-type]
+    # drifting at 0.5 m/s: plain 2.8 s, but never certain — 3.4 − 0.5t ≤ 2 − 0.3t needs
+    # t ≥ 7 s, by when the 2 m lateral half-width has eroded away (2 − 0.3t < 0 after 6.7 s)
+    slow = users_of([{"v": (10.0, 0)}, {"xy": (0.0, 3.4), "v": (10.0, -0.5)}])
+    assert ttc_boxes(slow, [0], [1], model="cv")[0] == pytest.approx(2.8)
+    assert ttc_boxes(slow, [0], [1], model="cv", velocity_margin_mps=0.3)[0] == np.inf
+    # CA pieces: the margin grows from now, not from the start of a piece. The braking
+    # leader (test_boxes_braking_leader_stops_instead_of_reversing) is at rest at x = 30
+    # from t = 2: 30 − 10t = 4 − 0.5t → t = 26 / 9.5
+    brake = users_of([{"v": (10.0, 0)}, {"xy": (20.0, 0), "v": (10.0, 0), "a": (-5.0, 0)}])
+    got = ttc_boxes(brake, [0], [1], model="ca", velocity_margin_mps=0.5)[0]
+    assert got == pytest.approx(26 / 9.5)
+    # boxes that overlap now stay at 0; a negative or NaN margin is refused
+    now = users_of([{}, {"xy": (3.0, 0.5)}])
+    assert ttc_boxes(now, [0], [1], model="cv", velocity_margin_mps=1.0)[0] == 0.0
+    with pytest.raises(InputError, match="velocity_margin_mps"):
+        ttc_boxes(now, [0], [1], velocity_margin_mps=-0.1)
+
+
 def _sat_overlap(ca: np.ndarray, cb: np.ndarray, tol: float = 0.0) -> np.ndarray:
     """Independent polygon test over S time samples: corners (S, 4, 2) each -> (S,) bool,
     True where no edge normal of either polygon separates them."""

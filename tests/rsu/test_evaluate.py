@@ -1,0 +1,121 @@
+"""Scorer.conflict_scores on hand-built frames: which conflicts count, how warnings map."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from rsu.evaluate import Scorer
+from rsu.sim.truth import Conflict
+
+
+def box(k: int) -> list[float]:
+    """A 50 px box of its own for each truth id (no two overlap)."""
+    return [100.0 * k, 0.0, 100.0 * k + 50.0, 50.0]
+
+
+#: Ground truth of the road users: car 1 drives east at 10 m/s towards car 2 standing 20 m
+#: ahead (true TTC (20 − 4.5) / 10 = 1.55 s in every frame); everyone else stands apart.
+MOVING = {1: {"xy": (0.0, 0.0), "speed": 10.0}, 2: {"xy": (20.0, 0.0)}}
+
+
+def truth_user(k: int, cls: str = "car") -> SimpleNamespace:
+    kin = MOVING.get(k, {"xy": (100.0 * k, 50.0)})
+    return SimpleNamespace(id=k, cls=cls, box=box(k), xy=np.array(kin["xy"]), heading=0.0,
+                           speed=kin.get("speed", 0.0), length=4.5, width=1.8)
+
+
+def frame(t: float, truth_ids: list[int], tracks: dict[int, int | None],
+          warnings: list[tuple[str, tuple[int, int]]] = (),
+          pedestrians: tuple[int, ...] = ()) -> SimpleNamespace:
+    """One FrameResult-like record.
+
+    Args:
+        t: scenario time, s; truth_ids: road users in view (box(k) each, kinematics from
+            ``MOVING``), ``pedestrians`` among them.
+        tracks: track id → the truth id whose box it has (None: a box on nothing).
+        warnings: (kind, (track, track)) raised in this frame.
+    """
+    users = [truth_user(k, "pedestrian" if k in pedestrians else "car") for k in truth_ids]
+    objs = [SimpleNamespace(id=tid, x_m=None, y_m=None, speed_mps=None) for tid in tracks]
+    xyxy = np.array([box(k) if k is not None else [5000.0, 0, 5050.0, 50.0]
+                     for k in tracks.values()]).reshape(-1, 4)
+    w = SimpleNamespace(warnings=[SimpleNamespace(kind=k, objects=list(p)) for k, p in warnings])
+    return SimpleNamespace(
+        frame=SimpleNamespace(truth=SimpleNamespace(t=t, users=users), ts=1000.0 + t),
+        objects=SimpleNamespace(objects=objs),
+        detections=SimpleNamespace(xyxy=xyxy),
+        warnings=w if warnings else None,
+    )
+
+
+def conflict(a: int, b: int, value: float, t: float, kind: str = "ttc") -> Conflict:
+    return Conflict(kind, (a, b), value, t, np.zeros(2))
+
+
+def test_targets_are_the_observable_conflicts() -> None:
+    conflicts = [
+        conflict(1, 2, 2.0, 5.0),  # both in view, true TTC 1.55 s in the frames: a target
+        conflict(1, 9, 1.0, 5.0),  # user 9 never in view: cannot be warned about
+        conflict(1, 3, 2.5, 50.0),  # long after the last frame (10 s)
+        conflict(3, 4, 2.5, 5.0),  # in view, but standing apart (TTC ∞) in every frame
+        conflict(2, 3, 4.5, 8.0),  # not a conflict (≥ 3 s) and not near one (≥ 3 + 1 s)
+        conflict(1, 3, 1.0, 9.0, kind="pet"),  # a PET target: both in view near 9 s
+        conflict(5, 6, 0.5, 5.0),  # two pedestrians: not the safety stage's business
+    ]
+    s = Scorer(None, conflicts=conflicts)  # type: ignore[arg-type]
+    tracks = {11: 1, 12: 2, 13: 3}
+    for t in range(11):
+        w = []
+        if t == 4:
+            w = [("ttc", (11, 12))]  # 1 s before the (1, 2) conflict: found
+        if t == 9:
+            w = [("ttc", (12, 13))]  # a false warning
+        s.add(frame(float(t), [1, 2, 3, 4, 5, 6], tracks, w, pedestrians=(5, 6)))  # type: ignore[arg-type]
+    c = s.conflict_scores()
+    assert (c["true_conflicts"], c["unobservable_conflicts"], c["found"]) == (2, 4, 1)
+    assert c["recall"] == pytest.approx(0.5)  # the PET target was not warned about
+    assert (c["warned_pairs"], c["unmatched_warned_pairs"]) == (2, 0)
+    assert c["precision"] == pytest.approx(0.5)
+
+
+def test_found_only_within_window() -> None:
+    s = Scorer(None, conflicts=[conflict(1, 2, 2.0, 5.0)], window_s=3.0)  # type: ignore[arg-type]
+    for t in range(11):
+        s.add(frame(float(t), [1, 2], {11: 1, 12: 2},  # type: ignore[arg-type]
+                    [("pet", (11, 12))] if t == 9 else []))
+    c = s.conflict_scores()
+    # warned 4 s after: not found, but the pair is a true conflict, so precision is 1
+    assert (c["found"], c["recall"], c["precision"]) == (0, 0.0, 1.0)
+
+
+def test_warnings_map_with_the_frame_matches() -> None:
+    # track 21 follows user 1 for 7 frames, then (an identity switch) user 3; user 2 is
+    # track 22 from t = 1 (track 25 at t = 0, which then drifts onto nothing); track 99
+    # never matches anyone
+    # a PET conflict of users 2 and 3 (observable: both in view from t = 7)
+    s = Scorer(None, conflicts=[conflict(2, 3, 1.0, 8.0, kind="pet")])  # type: ignore[arg-type]
+    for t in range(10):
+        if t == 0:
+            tracks: dict[int, int | None] = {21: 1, 25: 2, 99: None}
+        elif t < 7:
+            tracks = {21: 1, 22: 2, 25: None, 99: None}
+        else:
+            tracks = {21: 3, 22: 2, 99: None}
+        w = []
+        if t == 5:
+            # a ghost track and two tracks of the same user (25 mapped by its vote to 2)
+            w = [("ttc", (21, 99)), ("ttc", (22, 25))]
+        if t == 8:
+            w = [("pet", (21, 22))]  # track 21 is user 3 now: the (2, 3) conflict
+        truth = [1, 2] if t < 7 else [2, 3]
+        s.add(frame(float(t), truth, tracks, w))  # type: ignore[arg-type]
+    assert s._truth_id(21) == 1  # by majority vote track 21 is user 1 ...
+    c = s.conflict_scores()
+    # ... but the frame of the warning says 3: the conflict is found
+    assert (c["true_conflicts"], c["found"]) == (1, 1)
+    # the ghost pair and the same-user pair count as false warned pairs
+    assert (c["warned_pairs"], c["unmatched_warned_pairs"]) == (3, 2)
+    assert c["precision"] == pytest.approx(1 / 3)
