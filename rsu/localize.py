@@ -1,12 +1,28 @@
 """Localisation: each vehicle's ground position, heading and size from its keypoints.
 
 For every vehicle the class template is fitted to the detected keypoints with the current
-camera: unknowns are the ground position of the vehicle-frame origin (x, y), the heading
-ψ and a size scale s (prior N(1, σ_s²), so that a small car is not placed farther away
-than a big one). The fit is an iteratively re-weighted (Huber) Gauss-Newton run on all
-vehicles of a frame at once — a 4-unknown problem per vehicle, solved as a batch of 4×4
-systems so that ten vehicles cost well under a millisecond. Vehicles with too few usable
-keypoints fall back to the box's bottom-centre ray on the ground.
+camera: unknowns are the ground position of the footprint centre (x, y), the heading ψ and
+a size scale s (prior N(1, σ_s²), so that a small car is not placed farther away than a big
+one). The fit runs on all vehicles of a frame at once:
+
+1. a closed-form start: each keypoint's ray meets the horizontal plane at its template
+   height, and a weighted 2-D Procrustes alignment of the template's footprint to those
+   points gives (x, y, ψ) — labelled keypoints fix the heading, so no heading search;
+2. an iteratively re-weighted (Cauchy) Gauss-Newton refinement with an analytic Jacobian,
+   in undistorted pixel offsets (the keypoints are undistorted once), all vehicles in one
+   batch. A vehicle without a heading prior, or whose closed-form heading is far from its
+   prior, gets a second start (the reverse heading, resp. the prior) in the same batch;
+   the lower robust cost wins.
+
+Keypoint residuals are measured in units of an assumed keypoint noise that grows with the
+box (networks err in proportion to the crop they see), so the robust threshold means the
+same for a far car and a near bus. A heading prior (the track's) and optionally a position
+prior enter as robust (Cauchy) terms: they hold a confused vehicle unless its keypoints
+agree among themselves. (The edge pipeline passes no position prior: a prior from the
+track's own filter feeds the filter's errors back into its measurements, which tripled the
+speed error in the simulator.) A fit whose keypoints mostly disagree with it is rejected
+and the vehicle falls back to the box's bottom-centre ray on the ground, as do vehicles
+with too few usable keypoints.
 
 Ground-frame conventions: metres in the camera's scene/world frame; ψ is the direction of
 the vehicle's forward axis, counter-clockwise from +x (``atan2`` of the velocity), so the
@@ -30,17 +46,29 @@ FloatArray = NDArray[np.float64]
 
 #: Keypoint scores below this are treated as missing.
 MIN_SCORE = 0.3
-#: Fewer usable keypoints than this → box fallback (4 unknowns need ≥ 3 points, 2 rows each).
+#: Fewer usable (and, after the fit, agreeing) keypoints than this → box fallback.
 MIN_KEYPOINTS = 4
-#: Huber threshold of the reprojection residual, px.
-HUBER_PX = 3.0
+#: A fit is kept only if at least this fraction of its usable keypoints agree with it.
+MIN_INLIER_FRACTION = 0.5
+#: Assumed keypoint noise: the larger of this floor (px) and a fraction of the box diagonal.
+KEYPOINT_NOISE_PX = 1.5
+KEYPOINT_NOISE_FRACTION = 0.02
+#: Cauchy scale of the normalised residuals (in units of the keypoint noise); a keypoint
+#: this far off counts half, one 3× farther a tenth.
+CAUCHY_C = 2.5
 #: Standard deviation of the size-scale prior (per-vehicle size spread within a class).
 SCALE_PRIOR_STD = 0.05
-#: Assumed keypoint noise, px, for the position covariance.
-KEYPOINT_NOISE_PX = 1.5
-#: Heading hypotheses tried when no prior heading is known.
-_YAW_HYPOTHESES = 8
-_GN_STEPS = 12
+#: Standard deviation of the heading prior (a track's velocity heading lags in turns), rad.
+HEADING_PRIOR_STD = np.radians(15.0)
+#: Keypoints this far outside their box (fraction of the box size) are not used: a network
+#: that places a "visible" keypoint well off the vehicle it was shown is confused.
+BOX_MARGIN = 0.15
+_GN_STEPS = 4
+#: A vehicle gets a second start at its heading prior when the closed-form heading is
+#: farther than this from it, rad.
+_RETRY_HEADING_RAD = np.radians(60.0)
+#: Position-uncertainty summary of a box fallback, m.
+FALLBACK_POS_STD = 1.5
 
 
 @dataclass(frozen=True)
@@ -52,8 +80,12 @@ class Localization:
         heading: (N,) forward-axis direction, rad, counter-clockwise from +x.
         scale: (N,) fitted size scale relative to the class template.
         pos_std: (N,) 1-σ position uncertainty, m (isotropic summary).
-        rmse_px: (N,) reprojection RMSE of the used keypoints, px (NaN for box fixes).
+        rmse_px: (N,) reprojection RMSE of the keypoints that agree with the fit,
+            undistorted px (NaN for box fixes).
         from_keypoints: (N,) True where the template fit was used, False for box fallback.
+        cov: (N, 2, 2) position covariance, m² (None: isotropic ``pos_std²``). A fix from
+            keypoints is much less certain along the viewing ray than across it; a ground
+            filter given the matrix weights each direction by what it is worth.
     """
 
     xy: FloatArray
@@ -62,6 +94,7 @@ class Localization:
     pos_std: FloatArray
     rmse_px: FloatArray
     from_keypoints: NDArray[np.bool_]
+    cov: FloatArray | None = None
 
     def __post_init__(self) -> None:
         n = len(self.heading)
@@ -69,6 +102,8 @@ class Localization:
             "xy": (n, 2), "scale": (n,), "pos_std": (n,), "rmse_px": (n,),
             "from_keypoints": (n,),
         }
+        if self.cov is not None:
+            expected["cov"] = (n, 2, 2)
         for name, shape in expected.items():
             got = np.shape(getattr(self, name))
             if got != shape:
@@ -84,87 +119,225 @@ def _rot(psi: FloatArray) -> FloatArray:
     return np.stack([np.stack([s, c], -1), np.stack([-c, s], -1)], -2)
 
 
-def _world_points(params: FloatArray, kp: FloatArray) -> FloatArray:
-    """(M, 12, 3) world keypoints for params (M, 4) = (x, y, ψ, s) and templates (M, 12, 3)."""
-    c = np.cos(params[:, 2])[:, None]
-    s = np.sin(params[:, 2])[:, None]
-    scaled = kp * params[:, 3, None, None]
-    xv, yv = scaled[..., 0], scaled[..., 1]
-    out = np.empty_like(scaled)
-    # vehicle→ground rotation of _rot(ψ), written out (einsum is slow for 2×2 blocks)
-    out[..., 0] = xv * s + yv * c + params[:, 0, None]
-    out[..., 1] = -xv * c + yv * s + params[:, 1, None]
-    out[..., 2] = scaled[..., 2]
-    return out
+def _wrap(a: FloatArray) -> FloatArray:
+    """Angles wrapped to (−π, π]."""
+    return np.arctan2(np.sin(a), np.cos(a))
 
 
-def _residuals(
-    params: FloatArray, kp: FloatArray, uv: FloatArray, w: FloatArray, camera: Camera
-) -> FloatArray:
-    """(M, 12*2 + 1) weighted residuals: reprojection (px) and the scale prior."""
-    m = len(params)
-    proj = camera.project(_world_points(params, kp).reshape(-1, 3)).reshape(m, 12, 2)
-    r = (proj - uv) * w[..., None]
-    r = np.where(np.isfinite(r), r, 0.0)
-    prior = (params[:, 3] - 1.0) / SCALE_PRIOR_STD * KEYPOINT_NOISE_PX
-    return np.concatenate([r.reshape(m, -1), prior[:, None]], axis=1)
+@dataclass
+class _Problem:
+    """The per-vehicle data of one batched fit (M vehicles, 12 keypoints each).
+
+    Attributes:
+        kp: (M, 12, 3) template keypoints relative to the footprint centre, m.
+        obs: (M, 12, 2) observed undistorted pixel offsets (0 where unused).
+        w0: (M, 12) keypoint weights (score; 0 = unused).
+        sigma: (M,) keypoint noise, px.
+        head: (M,) heading prior, rad (NaN = none).
+        pos: (M, 2) position prior, m (NaN = none).
+        pos_std: (M,) its σ, m.
+    """
+
+    kp: FloatArray
+    obs: FloatArray
+    w0: FloatArray
+    sigma: FloatArray
+    head: FloatArray
+    pos: FloatArray
+    pos_std: FloatArray
+
+    def take(self, rows: NDArray[np.intp]) -> _Problem:
+        return _Problem(*(getattr(self, f)[rows] for f in
+                          ("kp", "obs", "w0", "sigma", "head", "pos", "pos_std")))
+
+
+def _project(
+    p: FloatArray, prob: _Problem, camera: Camera, jacobian: bool
+) -> tuple[FloatArray, FloatArray | None]:
+    """Normalised residuals (M, 12, 2) of params p (M, 4) = (x, y, ψ, s), and their
+    Jacobian (M, 12, 2, 4) when asked (analytic: rotation, scale, pinhole).
+
+    Written as a few batched matrix products: the per-call overhead of numpy, not the
+    arithmetic, is what costs at a dozen vehicles.
+    """
+    m = len(p)
+    c = np.cos(p[:, 2])[:, None]
+    s = np.sin(p[:, 2])[:, None]
+    sc = p[:, 3, None]
+    xv, yv, zv = prob.kp[..., 0], prob.kp[..., 1], prob.kp[..., 2]
+    # vehicle→ground rotation of _rot(ψ), unscaled: g = (xv sψ + yv cψ, −xv cψ + yv sψ)
+    gx = xv * s + yv * c
+    gy = -xv * c + yv * s
+    world = np.stack([p[:, 0, None] + sc * gx, p[:, 1, None] + sc * gy, sc * zv], -1)
+    cam = world @ camera.R.T + camera.T  # (M, 12, 3)
+    # points at or behind the camera: keep them finite and let the weights drop them
+    z = np.maximum(cam[..., 2], 1e-3)
+    fz = camera.f / z / prob.sigma[:, None]
+    uv = cam[..., :2] * fz[..., None]
+    res = uv - prob.obs / prob.sigma[:, None, None]
+    if not jacobian:
+        return res, None
+    # d(world)/dθ, θ = (x, y, ψ, s): (M, 12, 3, 4)
+    dw = np.zeros((m, 12, 3, 4))
+    dw[..., 0, 0] = 1.0
+    dw[..., 1, 1] = 1.0
+    dw[..., 0, 2] = -sc * gy
+    dw[..., 1, 2] = sc * gx
+    dw[..., 0, 3] = gx
+    dw[..., 1, 3] = gy
+    dw[..., 2, 3] = zv
+    dcam = camera.R @ dw  # (M, 12, 3, 4)
+    # pinhole: d(f X/Z)/dX_c = f/Z (1, 0, −X/Z), d(f Y/Z)/dX_c = f/Z (0, 1, −Y/Z)
+    jac = (dcam[..., :2, :] - (cam[..., :2] / z[..., None])[..., None] * dcam[..., 2:3, :])
+    jac *= fz[..., None, None]
+    return res, jac
+
+
+def _cauchy(r2: FloatArray) -> FloatArray:
+    """IRLS weight ρ'(r)/r of the Cauchy loss for squared normalised residuals r²."""
+    return 1.0 / (1.0 + r2 / CAUCHY_C**2)
+
+
+def _cost(res: FloatArray, p: FloatArray, prob: _Problem) -> FloatArray:
+    """(M,) robust cost: Cauchy keypoint and prior terms plus the Gaussian scale prior."""
+    rho = 0.5 * CAUCHY_C**2 * np.log1p(np.sum(res**2, -1) / CAUCHY_C**2)
+    cost = np.sum(prob.w0 * rho, axis=1) + 0.5 * ((p[:, 3] - 1.0) / SCALE_PRIOR_STD) ** 2
+    for r2 in _prior_r2(p, prob):
+        given = np.isfinite(r2)
+        cost += np.where(given, 0.5 * CAUCHY_C**2 * np.log1p(
+            np.where(given, r2, 0.0) / CAUCHY_C**2), 0.0)
+    return cost
+
+
+def _prior_r2(p: FloatArray, prob: _Problem) -> tuple[FloatArray, FloatArray]:
+    """Squared normalised residuals of the heading and position priors (NaN = no prior)."""
+    dh = _wrap(p[:, 2] - prob.head) / HEADING_PRIOR_STD
+    dp = np.sum((p[:, :2] - prob.pos) ** 2, axis=1) / prob.pos_std**2
+    return dh**2, dp
+
+
+def _normal_equations(
+    p: FloatArray, prob: _Problem, camera: Camera
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """IRLS normal equations at p (M, 4): information (M, 4, 4), gradient (M, 4) and the
+    keypoint residuals (M, 12, 2) in noise units."""
+    res, jac = _project(p, prob, camera, True)
+    assert jac is not None
+    w = prob.w0 * _cauchy(np.sum(res**2, -1))  # (M, 12)
+    j2 = jac.reshape(len(p), 24, 4)
+    jw = j2 * np.repeat(w, 2, axis=1)[..., None]
+    info = jw.transpose(0, 2, 1) @ j2
+    grad = (jw.transpose(0, 2, 1) @ res.reshape(len(p), 24, 1))[..., 0]
+    info[:, 3, 3] += 1.0 / SCALE_PRIOR_STD**2
+    grad[:, 3] += (p[:, 3] - 1.0) / SCALE_PRIOR_STD**2
+    r2h, r2p = _prior_r2(p, prob)
+    has_head = np.isfinite(r2h)
+    if np.any(has_head):
+        wh = np.where(has_head, _cauchy(np.where(has_head, r2h, 0.0)), 0.0)
+        wh /= HEADING_PRIOR_STD**2
+        info[:, 2, 2] += wh
+        grad[:, 2] += wh * np.where(has_head, _wrap(p[:, 2] - prob.head), 0.0)
+    has_pos = np.isfinite(r2p)
+    if np.any(has_pos):
+        wp = np.where(has_pos, _cauchy(np.where(has_pos, r2p, 0.0)), 0.0) / prob.pos_std**2
+        info[:, 0, 0] += wp
+        info[:, 1, 1] += wp
+        grad[:, :2] += wp[:, None] * np.where(has_pos[:, None], p[:, :2] - prob.pos, 0.0)
+    return info, grad, res
 
 
 def _gauss_newton(
-    params: FloatArray,
-    kp: FloatArray,
-    uv: FloatArray,
-    w0: FloatArray,
-    camera: Camera,
-    n_steps: int = _GN_STEPS,
-) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """Batched IRLS Gauss-Newton; returns params (M, 4), cost (M,), normal matrices (M, 4, 4).
+    p: FloatArray, prob: _Problem, camera: Camera, n_steps: int
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """Batched IRLS Gauss-Newton from p (M, 4).
 
-    ``w0`` (M, 12) are the keypoint scores (0 = unused); the Huber weights are refreshed
-    from each iteration's residuals.
+    Returns:
+        params (M, 4), robust cost (M,), information matrices (M, 4, 4) at the result
+        (units 1/m², 1/rad², 1 — the residuals are in noise units), and the final keypoint
+        residuals (M, 12, 2) in noise units.
     """
-    steps = np.array([1e-4, 1e-4, 1e-5, 1e-5])
-    p = params.copy()
-    m = len(p)
-    mask = (w0 > 0).astype(np.float64)
-    kp5, uv5, mask5 = np.tile(kp, (5, 1, 1)), np.tile(uv, (5, 1, 1)), np.tile(mask, (5, 1))
-    jtj = np.zeros((m, 4, 4))
-
-    def weights(raw: FloatArray) -> FloatArray:
-        # Score × Huber weight per keypoint (from its current residual), 1 for the prior.
-        norm = np.linalg.norm(raw[:, :-1].reshape(m, 12, 2), axis=-1)
-        w = w0 * np.sqrt(np.minimum(1.0, HUBER_PX / np.maximum(norm, 1e-12)))
-        return np.concatenate([np.repeat(w, 2, axis=1), np.ones((m, 1))], axis=1)
-
+    p = p.copy()
+    eye = 1e-6 * np.eye(4)
     for _ in range(n_steps):
-        # Base and the four forward-difference points in one batched projection.
-        batch = np.tile(p, (5, 1))
-        for k in range(4):
-            batch[(k + 1) * m:(k + 2) * m, k] += steps[k]
-        raw = _residuals(batch, kp5, uv5, mask5, camera).reshape(5, m, -1)
-        wv = weights(raw[0])
-        r0 = raw[0] * wv
-        jac = np.moveaxis((raw[1:] - raw[0]) * wv / steps[:, None, None], 0, -1)
-        jt = jac.transpose(0, 2, 1)
-        jtj = jt @ jac + 1e-9 * np.eye(4)
-        jtr = (jt @ r0[..., None])[..., 0]
-        delta = -np.linalg.solve(jtj, jtr[..., None])[..., 0]
+        info, grad, _res = _normal_equations(p, prob, camera)
+        delta = -np.linalg.solve(info + eye, grad[..., None])[..., 0]
         delta[:, :2] = np.clip(delta[:, :2], -5.0, 5.0)
         delta[:, 2] = np.clip(delta[:, 2], -0.5, 0.5)
         delta[:, 3] = np.clip(delta[:, 3], -0.2, 0.2)
-        p = p + delta
+        p += delta
         p[:, 3] = np.clip(p[:, 3], 0.5, 2.0)
-        if np.all(np.abs(delta[:, :2]) < 1e-4):
+        if np.all(np.abs(delta[:, :3]) < 1e-4):
             break
-    raw = _residuals(p, kp, uv, mask, camera)
-    cost = np.sum((raw * weights(raw)) ** 2, axis=1)
-    return p, cost, jtj
+    info, _grad, res = _normal_equations(p, prob, camera)
+    return p, _cost(res, p, prob), info, res
+
+
+def _procrustes(
+    ground: FloatArray, tpl: FloatArray, w: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """Weighted 2-D rigid alignment: heading ψ (M,) and centre (M, 2) mapping template
+    footprint points ``tpl`` (M, 12, 2) onto ``ground`` (M, 12, 2) with weights w (M, 12)."""
+    sw = np.maximum(w.sum(1, keepdims=True), 1e-12)
+    gm = np.sum(ground * w[..., None], 1) / sw
+    tm = np.sum(tpl * w[..., None], 1) / sw
+    g = (ground[..., 0] - gm[:, 0, None]) + 1j * (ground[..., 1] - gm[:, 1, None])
+    q = (tpl[..., 0] - tm[:, 0, None]) + 1j * (tpl[..., 1] - tm[:, 1, None])
+    a = np.angle(np.sum(w * g * np.conj(q), axis=1))  # rotation template → ground
+    psi = a + np.pi / 2  # _rot(ψ) is the rotation by ψ − π/2
+    rot = _rot(psi)
+    centre = gm - np.einsum("mij,mj->mi", rot, tm)
+    return psi, centre
+
+
+def _initial_pose(
+    camera: Camera, uv: FloatArray, kp: FloatArray, w0: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """Closed-form start: (ψ (M,), centre (M, 2)) from the keypoint rays met at their
+    template heights, aligned by a twice re-weighted Procrustes fit."""
+    m = len(uv)
+    flat = np.where(w0[..., None] > 0, uv, camera.cx).reshape(-1, 2)
+    d = camera.rays(flat).reshape(m, 12, 3)
+    c = camera.center
+    dz = d[..., 2]
+    t = (kp[..., 2] - c[2]) / np.where(np.abs(dz) > 1e-9, dz, np.nan)
+    ground = c[:2] + t[..., None] * d[..., :2]
+    ok = (w0 > 0) & np.isfinite(t) & (t > 0)
+    w = np.where(ok, w0, 0.0)
+    ground = np.where(ok[..., None], ground, 0.0)
+    psi, centre = _procrustes(ground, kp[..., :2], w)
+    for _ in range(2):
+        # down-weight points far from the current alignment (a wrong keypoint, or a high
+        # one whose ray grazes its plane)
+        fit = centre[:, None, :] + np.einsum("mij,mkj->mki", _rot(psi), kp[..., :2])
+        dist = np.linalg.norm(fit - ground, axis=-1)
+        # robust spread: the weighted mean distance (a median per vehicle costs more)
+        spread = np.sum(w * dist, 1) / np.maximum(w.sum(1), 1e-12)
+        scale = np.maximum(spread, 0.3)
+        psi, centre = _procrustes(ground, kp[..., :2], w / (1.0 + (dist / scale[:, None]) ** 2))
+    return psi, centre
 
 
 def box_ground_points(camera: Camera, boxes: FloatArray) -> FloatArray:
     """(N, 2) ground points under the bottom-centre of boxes (N, 4) x1, y1, x2, y2 px."""
     bottom = np.column_stack([(boxes[:, 0] + boxes[:, 2]) / 2, boxes[:, 3]])
     return camera.intersect_plane(bottom, 0.0)[:, :2]
+
+
+def _box_fix(
+    camera: Camera, boxes: FloatArray, length: FloatArray, width: FloatArray
+) -> FloatArray:
+    """(N, 2) footprint centres from boxes (N, 4) px alone (the keypoint fallback).
+
+    The box's bottom-centre ray meets the ground at the footprint's nearest edge, so the
+    centre is pushed back along the viewing direction by about a quarter of length + width
+    (the footprint's half-extent averaged over headings). Matching a cuboid of the track's
+    heading to the box was tried and dropped: at long range it made the fixes jitter
+    (highway speed error up by a third).
+    """
+    ground = box_ground_points(camera, boxes)
+    view = ground - camera.center[:2]
+    view /= np.maximum(np.linalg.norm(view, axis=1, keepdims=True), 1e-9)
+    return ground + view * ((length + width) / 4)[:, None]
 
 
 def localize(
@@ -175,6 +348,8 @@ def localize(
     boxes: FloatArray,
     *,
     heading_prior: FloatArray | None = None,
+    position_prior: FloatArray | None = None,
+    position_prior_std: FloatArray | None = None,
     templates: dict[str, VehicleTemplate] | None = None,
 ) -> Localization:
     """Fit the class templates to N vehicles' keypoints.
@@ -184,9 +359,13 @@ def localize(
         keypoints_px: (N, 12, 2) detected keypoints, full-image distorted pixels.
         scores: (N, 12) keypoint confidences in [0, 1]; below ``MIN_SCORE`` = missing.
         classes: N class names; unknown classes use the "car" template.
-        boxes: (N, 4) detection boxes x1, y1, x2, y2 px (fallback and initialisation).
-        heading_prior: optional (N,) headings (rad, NaN = unknown), e.g. from the track's
-            velocity; without one several heading hypotheses are tried.
+        boxes: (N, 4) detection boxes x1, y1, x2, y2 px (fallback, sanity check of the
+            keypoints and the keypoint noise scale).
+        heading_prior: optional (N,) headings (rad, NaN = unknown), e.g. from the track;
+            a robust prior of σ ``HEADING_PRIOR_STD`` and a start of the fit.
+        position_prior: optional (N, 2) footprint centres, m (NaN rows = unknown), e.g. the
+            track's predicted position; a robust prior of σ ``position_prior_std``.
+        position_prior_std: (N,) σ of the position prior, m (required with it, > 0).
         templates: class templates (default: the built-in ones).
 
     Returns:
@@ -202,66 +381,116 @@ def localize(
     ):
         if arr.shape != shape:
             raise InputError(f"localize: {name} expected shape {shape}, got {arr.shape}")
+    head = np.full(n, np.nan) if heading_prior is None else np.asarray(
+        heading_prior, dtype=np.float64).reshape(-1)
+    if head.shape != (n,):
+        raise InputError(f"localize: heading_prior expected shape ({n},), got {head.shape}")
+    pos = np.full((n, 2), np.nan)
+    pos_sd = np.ones(n)
+    if position_prior is not None:
+        pos = np.array(position_prior, dtype=np.float64)
+        if pos.shape != (n, 2):
+            raise InputError(f"localize: position_prior expected shape ({n}, 2), got {pos.shape}")
+        if position_prior_std is None:
+            raise InputError("localize: position_prior needs position_prior_std")
+        pos_sd = np.asarray(position_prior_std, dtype=np.float64).reshape(-1)
+        if pos_sd.shape != (n,):
+            raise InputError(
+                f"localize: position_prior_std expected shape ({n},), got {pos_sd.shape}")
+        given = np.all(np.isfinite(pos), axis=1)
+        if np.any(given & ~(pos_sd > 0)):
+            raise InputError("localize: position_prior_std must be > 0 where a prior is given")
+        pos[~given] = np.nan
+        pos_sd = np.where(given, pos_sd, 1.0)
     if n == 0:
         z = np.zeros(0)
         return Localization(np.zeros((0, 2)), z, z, z, z, np.zeros(0, dtype=bool))
 
     tpl = [templates.get(c) or templates["car"] for c in classes]
-    kp3 = np.stack([t.keypoints for t in tpl])
-    mid_y = np.array([(t.keypoints[4, 1] + t.keypoints[6, 1]) / 2 for t in tpl])
-    w0 = np.where((sc >= MIN_SCORE) & np.all(np.isfinite(kp_px), axis=-1), sc, 0.0)
+    kp3 = np.stack([t.keypoints for t in tpl]).astype(np.float64)
+    mid_y = (kp3[:, 4, 1] + kp3[:, 6, 1]) / 2
+    kpc = kp3.copy()
+    kpc[..., 1] -= mid_y[:, None]  # template relative to the footprint centre
+    length = np.array([t.length_m for t in tpl])
+    width = np.array([t.width_m for t in tpl])
+
+    bw = bx[:, 2] - bx[:, 0]
+    bh = bx[:, 3] - bx[:, 1]
+    inside = (
+        (kp_px[..., 0] >= bx[:, 0, None] - BOX_MARGIN * bw[:, None])
+        & (kp_px[..., 0] <= bx[:, 2, None] + BOX_MARGIN * bw[:, None])
+        & (kp_px[..., 1] >= bx[:, 1, None] - BOX_MARGIN * bh[:, None])
+        & (kp_px[..., 1] <= bx[:, 3, None] + BOX_MARGIN * bh[:, None])
+    )
+    finite = np.all(np.isfinite(kp_px), axis=-1)
+    w0 = np.where((sc >= MIN_SCORE) & finite & inside, sc, 0.0)
     good = np.count_nonzero(w0, axis=1) >= MIN_KEYPOINTS
 
-    # Box fallback for everyone; overwritten by the template fit where it is possible.
-    ground = box_ground_points(camera, bx)
-    heading = np.zeros(n) if heading_prior is None else np.nan_to_num(heading_prior, nan=0.0)
-    xy = ground.copy()
-    # The box bottom touches the footprint's nearest edge: push the centre back by about a
-    # quarter of length + width along the viewing direction.
-    view = ground - camera.center[:2]
-    view /= np.maximum(np.linalg.norm(view, axis=1, keepdims=True), 1e-9)
-    depth = np.array([(t.length_m + t.width_m) / 4 for t in tpl])
-    xy = xy + view * depth[:, None]
-    pos_std = np.full(n, 1.5)
+    heading = head.copy()
+    xy = np.full((n, 2), np.nan)
+    pos_std = np.full(n, FALLBACK_POS_STD)
     rmse = np.full(n, np.nan)
     scale = np.ones(n)
     used = np.zeros(n, dtype=bool)
+    cov_xy = np.zeros((n, 2, 2))
 
-    idx = np.flatnonzero(good & np.all(np.isfinite(ground), axis=1))
+    idx = np.flatnonzero(good)
     if len(idx):
-        prior = (
-            np.full(n, np.nan) if heading_prior is None
-            else np.asarray(heading_prior, dtype=np.float64).reshape(n)
-        )
-        hyps = np.linspace(-np.pi, np.pi, _YAW_HYPOTHESES, endpoint=False)
-        # One start per vehicle with a heading prior, several without one.
-        owner = np.concatenate(
-            [[i] if np.isfinite(prior[i]) else [i] * len(hyps) for i in idx]
-        ).astype(int)
-        psi0 = np.concatenate([[prior[i]] if np.isfinite(prior[i]) else hyps for i in idx])
-        rot = _rot(psi0)
-        offset = np.einsum(
-            "mij,mj->mi", rot, np.column_stack([np.zeros(len(owner)), mid_y[owner]])
-        )
-        p0 = np.column_stack([xy[owner] - offset, psi0, np.ones(len(owner))])
-        # A few steps from every start pick each vehicle's basin; only the winner is
-        # iterated to convergence (a third of the cost of iterating all starts).
-        p, cost, _ = _gauss_newton(p0, kp3[owner], kp_px[owner], w0[owner], camera, 3)
-        order = np.lexsort((cost, owner))
-        first = order[np.r_[True, owner[order][1:] != owner[order][:-1]]]
-        p, _, jtj = _gauss_newton(p[first], kp3[idx], kp_px[idx], w0[idx], camera)
         m = len(idx)
-        rot = _rot(p[:, 2])
-        centre = p[:, :2] + np.einsum(
-            "mij,mj->mi", rot, np.column_stack([np.zeros(m), mid_y[idx] * p[:, 3]])
-        )
-        cov = np.linalg.inv(jtj) * KEYPOINT_NOISE_PX**2
-        npts = np.count_nonzero(w0[idx], axis=1)
-        res = _residuals(p, kp3[idx], kp_px[idx], (w0[idx] > 0).astype(float), camera)
-        xy[idx] = centre
-        heading[idx] = np.arctan2(np.sin(p[:, 2]), np.cos(p[:, 2]))
-        scale[idx] = p[:, 3]
-        pos_std[idx] = np.sqrt(np.maximum(cov[:, 0, 0] + cov[:, 1, 1], 0.0) / 2)
-        rmse[idx] = np.sqrt(np.sum(res[:, :-1] ** 2, axis=1) / np.maximum(npts, 1))
-        used[idx] = True
-    return Localization(xy, heading, scale, pos_std, rmse, used)
+        obs_px = np.where(w0[idx, :, None] > 0, kp_px[idx], camera.cx)
+        und = camera.undistort_pixels(obs_px.reshape(-1, 2)).reshape(m, 12, 2)
+        # offsets from the principal point, x in units of f (the pinhole of _project)
+        obs = np.stack([(und[..., 0] - camera.cx) / camera.sx, und[..., 1] - camera.cy], -1)
+        sigma = np.maximum(KEYPOINT_NOISE_PX, KEYPOINT_NOISE_FRACTION * np.hypot(bw, bh))[idx]
+        prob = _Problem(kpc[idx], obs, w0[idx], sigma, head[idx], pos[idx], pos_sd[idx])
+        psi0, centre0 = _initial_pose(camera, kp_px[idx], kpc[idx], w0[idx])
+        # One batch of starts: the closed-form pose for every vehicle, plus a second start
+        # where that one is doubtful — the track's heading where the closed form is far
+        # from it, the reverse heading where there is no track heading (against a network
+        # that swapped front and back). The lower robust cost wins.
+        prior_ok = np.isfinite(head[idx])
+        far = prior_ok & (np.abs(_wrap(psi0 - head[idx])) > _RETRY_HEADING_RAD)
+        extra = np.flatnonzero(far | ~prior_ok)
+        alt = np.where(prior_ok[extra], head[idx[extra]], psi0[extra] + np.pi)
+        owner = np.r_[np.arange(m), extra]
+        p0 = np.column_stack([centre0[owner], np.r_[psi0, alt], np.ones(len(owner))])
+        p, cost, info, res = _gauss_newton(p0, prob.take(owner), camera, _GN_STEPS)
+        best = np.arange(m)
+        if len(extra):
+            second = np.arange(m, len(owner))
+            better = cost[second] < cost[extra]
+            best[extra[better]] = second[better]
+        p, info, res = p[best], info[best], res[best]
+        r2 = np.sum(res**2, -1)
+        usable = prob.w0 > 0
+        inlier = usable & (r2 < CAUCHY_C**2)
+        n_in = np.count_nonzero(inlier, axis=1)
+        n_use = np.count_nonzero(usable, axis=1)
+        keep = (n_in >= MIN_KEYPOINTS) & (n_in >= MIN_INLIER_FRACTION * n_use)
+        keep &= np.all(np.isfinite(p), axis=1)
+        # noise-unit χ² per coordinate of the agreeing keypoints: > 1 means the keypoints
+        # are worse than assumed, and the position is that much less certain
+        chi = np.sum(np.where(inlier, r2, 0.0), 1) / np.maximum(2 * n_in - 4, 1)
+        try:
+            cov = np.linalg.inv(info)
+        except np.linalg.LinAlgError:
+            cov = np.linalg.pinv(info)
+        var_xy = np.maximum(cov[:, 0, 0] + cov[:, 1, 1], 0.0) / 2
+        inflate = np.maximum(chi, 1.0) * n_use / np.maximum(n_in, 1)
+        std = np.sqrt(var_xy * inflate)
+        k_idx = idx[keep]
+        xy[k_idx] = p[keep, :2]
+        heading[k_idx] = _wrap(p[keep, 2])
+        scale[k_idx] = p[keep, 3]
+        pos_std[k_idx] = std[keep]
+        cov_xy[k_idx] = cov[keep, :2, :2] * inflate[keep, None, None]
+        px2 = np.where(inlier, r2, 0.0) * sigma[:, None] ** 2
+        rmse[k_idx] = np.sqrt(np.sum(px2, 1) / np.maximum(n_in, 1))[keep]
+        used[k_idx] = True
+
+    fb = ~used
+    if np.any(fb):
+        xy[fb] = _box_fix(camera, bx[fb], length[fb], width[fb])
+        heading[fb] = np.nan_to_num(head[fb], nan=0.0)
+    cov_xy[~used] = np.eye(2) * pos_std[~used, None, None] ** 2
+    return Localization(xy, heading, scale, pos_std, rmse, used, cov_xy)

@@ -45,7 +45,7 @@ from rsu.preprocess import ContrastEnhancer, Stabilizer, apply_transform
 from rsu.safety.engine import SafetyEngine
 from rsu.safety.state import ROAD_USER_CLASSES, RoadUsers
 from rsu.sources import Frame
-from rsu.track import ByteTracker, GroundState, create_motion_filter
+from rsu.track import ByteTracker, GroundKalman, GroundState, create_motion_filter
 
 log = logging.getLogger(__name__)
 
@@ -62,6 +62,15 @@ _FILTERS = {"cv": "kalman-cv", "ca": "kalman-ca", "baseline": "seed003"}
 MAX_RANGE_M = 1000.0
 #: A track's class is the keypoint network's vote once it is this sure on average.
 _CLASS_VOTE_MIN = 0.5
+#: A track's heading is remembered (and used as the localisation prior) while its filter
+#: moves at least this fast (m/s) with at most this heading σ (rad).
+_HEADING_MIN_SPEED = 3.0
+_HEADING_MAX_STD = math.radians(10.0)
+#: A track without a ground fix in a frame reports its filter's prediction for this long
+#: after its last fix, s.
+_COAST_S = 0.5
+#: Innovation gate of the per-track Kalman filters, σ.
+_FILTER_GATE = 3.0
 
 
 class CameraState:
@@ -184,6 +193,10 @@ class TrackInfo:
     state: GroundState | None = None
     dims: tuple[float, float, float] | None = None
     scale: float = 1.0
+    #: the ground filter's heading when the track last moved clearly, rad (NaN: never)
+    heading: float = math.nan
+    #: time of the last ground fix fed to the filter, s
+    last_fix_t: float = -math.inf
 
     def vote(self, cls: str, score: float) -> None:
         self.class_votes[cls] = self.class_votes.get(cls, 0.0) + score
@@ -431,13 +444,11 @@ class EdgePipeline:
         camera, version = self.camera.get()
         ground = np.full((n, 2), np.nan)
         pos_std = np.full(n, np.nan)
+        pos_cov: dict[int, np.ndarray] = {}  # row → (2, 2) m², for the Kalman filters
         if camera is not None and n:
-            prior = np.array([
-                self.tracks[int(tids[i])].state.heading_rad
-                if self.tracks[int(tids[i])].state is not None
-                and self.tracks[int(tids[i])].state.speed_mps > 2.0 else np.nan
-                for i in range(n)
-            ])
+            # The heading a track last showed while clearly moving: a car stopped at a
+            # light keeps it, where its filter's velocity heading is noise.
+            prior = np.array([self.tracks[int(tids[i])].heading for i in range(n)])
             veh = np.flatnonzero(is_kp)
             if len(veh):
                 loc = localize(camera, kp_xy[veh], kp_score[veh],
@@ -446,6 +457,8 @@ class EdgePipeline:
                                templates=dict(self.templates))
                 ground[veh] = loc.xy
                 pos_std[veh] = loc.pos_std
+                if loc.cov is not None:
+                    pos_cov.update(zip(veh.tolist(), loc.cov, strict=True))
                 # A box cut by the image border says nothing about where the vehicle
                 # touches the ground: without a keypoint fit, leave it unlocalised.
                 cut = _touches_border(boxes[veh], self.image_size) & ~loc.from_keypoints
@@ -472,10 +485,28 @@ class EdgePipeline:
             info = self.tracks[int(tids[i])]
             if np.all(np.isfinite(ground[i])):
                 try:
-                    info.state = info.motion.update(frame.ts, ground[i], float(pos_std[i]))
+                    meas = pos_cov.get(i) if isinstance(info.motion, GroundKalman) else None
+                    info.state = info.motion.update(
+                        frame.ts, ground[i], float(pos_std[i]) if meas is None else meas)
                 except Exception as exc:  # a filter must never take the frame down
                     log.warning("ground filter of track %d failed: %s", tids[i], exc)
-            states.append(info.state if np.all(np.isfinite(ground[i])) else None)
+                info.last_fix_t = frame.ts
+                s = info.state
+                if (s is not None and s.speed_mps >= _HEADING_MIN_SPEED
+                        and s.heading_std_rad <= _HEADING_MAX_STD):
+                    info.heading = s.heading_rad
+                states.append(info.state)
+            elif info.state is not None and 0.0 < frame.ts - info.last_fix_t <= _COAST_S:
+                # No usable fix this frame (keypoints rejected on a box cut by the image
+                # border, typically a vehicle leaving the view): coast on the filter's
+                # prediction for a short while rather than drop a well-tracked vehicle.
+                try:
+                    info.state = info.motion.predict(frame.ts)
+                except Exception as exc:
+                    log.warning("ground filter of track %d failed: %s", tids[i], exc)
+                states.append(info.state)
+            else:
+                states.append(None)
         t0 = lap("filter", t0)
 
         warnings_msg = None
@@ -512,9 +543,12 @@ class EdgePipeline:
     def _track(self, tid: int, t: float) -> TrackInfo:
         info = self.tracks.get(tid)
         if info is None:
-            info = TrackInfo(create_motion_filter(_FILTERS.get(self.config.tracking.ground_model,
-                                                               self.config.tracking.ground_model)),
-                             first_t=t, last_t=t)
+            name = _FILTERS.get(self.config.tracking.ground_model,
+                                self.config.tracking.ground_model)
+            # Kalman filters gate their innovations: one bad template fit must not throw
+            # a track's position, speed and heading
+            opts = {"gate": _FILTER_GATE} if name.startswith("kalman") else {}
+            info = TrackInfo(create_motion_filter(name, **opts), first_t=t, last_t=t)
             self.tracks[tid] = info
         info.last_t = t
         return info

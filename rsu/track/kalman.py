@@ -98,6 +98,11 @@ class GroundKalman:
         pos_std_m: default measurement standard deviation, m.
         init_speed_std: prior σ of each velocity component at the first fix, m/s.
         init_accel_std: prior σ of each acceleration component (CA), m/s².
+        gate: innovation gate, in σ of the innovation (None = off). A measurement whose
+            Mahalanobis distance d from the prediction exceeds ``gate`` has its covariance
+            inflated by d / gate (a Huber weight on the innovation): an outlier fix pulls
+            the track a little instead of throwing it, and a track that really moved
+            follows within a few updates, since its predicted covariance keeps growing.
     """
 
     def __init__(
@@ -108,6 +113,7 @@ class GroundKalman:
         pos_std_m: float = 0.3,
         init_speed_std: float = 15.0,
         init_accel_std: float = 3.0,
+        gate: float | None = None,
     ) -> None:
         if model not in ("cv", "ca"):
             raise ConfigError(f"motion model must be 'cv' or 'ca', got {model!r}")
@@ -116,6 +122,11 @@ class GroundKalman:
             raise ConfigError(f"process noise q must be > 0, got {q}")
         if pos_std_m <= 0:
             raise ConfigError(f"pos_std_m must be > 0, got {pos_std_m}")
+        if gate is not None and not gate > 0:
+            raise ConfigError(f"gate must be > 0 (or None), got {gate}")
+        self.gate = None if gate is None else float(gate)
+        #: number of updates whose measurement the gate down-weighted
+        self.n_gated = 0
         self.model: MotionModel = model
         self.q = q
         self.pos_std_m = float(pos_std_m)
@@ -190,11 +201,20 @@ class GroundKalman:
             return self.state()
         x, p = self._predicted(float(t))
         h = self._h
+        nu = z - x[:2]
         s = p[:2, :2] + r  # H P Hᵀ + R with H selecting (x, y)
         det = s[0, 0] * s[1, 1] - s[0, 1] * s[1, 0]
         s_inv = np.array([[s[1, 1], -s[0, 1]], [-s[1, 0], s[0, 0]]]) / det
+        if self.gate is not None:
+            d = math.sqrt(max(float(nu @ s_inv @ nu), 0.0))
+            if d > self.gate:
+                r = r * (d / self.gate)
+                s = p[:2, :2] + r
+                det = s[0, 0] * s[1, 1] - s[0, 1] * s[1, 0]
+                s_inv = np.array([[s[1, 1], -s[0, 1]], [-s[1, 0], s[0, 0]]]) / det
+                self.n_gated += 1
         k = p[:, :2] @ s_inv  # P Hᵀ S⁻¹
-        x = x + k @ (z - x[:2])
+        x = x + k @ nu
         # Joseph form: stays symmetric positive-definite over thousands of updates
         ikh = self._eye - k @ h
         p = ikh @ p @ ikh.T + k @ r @ k.T

@@ -77,3 +77,56 @@ def test_shapes_checked(camera) -> None:
     empty = localize(camera, np.zeros((0, 12, 2)), np.zeros((0, 12)), [], np.zeros((0, 4)))
     assert len(empty) == 0
 
+
+
+def test_outlier_keypoints_do_not_move_the_fit(camera) -> None:
+    """Two of ten visible keypoints 25 px off (a confused network): the Cauchy-weighted
+    fit stays within the clean tolerances; keypoints far outside their box are ignored."""
+    rng = np.random.default_rng(4)
+    poses = [(-3.5, 25.0, np.pi / 2), (4.0, 40.0, 0.4)]
+    kp, boxes = synth(camera, poses, ["car", "suv"], rng)
+    scores = np.ones((2, 12))
+    scores[:, [1, 3]] = 0.0
+    kp[0, [4, 8]] += [25.0, 18.0]
+    kp[1, 6] += [400.0, 0.0]  # well outside the box
+    loc = localize(camera, kp, scores, ["car", "suv"], boxes)
+    err = np.linalg.norm(loc.xy - np.array(poses)[:, :2], axis=1)
+    assert np.all(loc.from_keypoints)
+    assert np.all(err < 0.3), err
+    dpsi = np.angle(np.exp(1j * (loc.heading - np.array(poses)[:, 2])))
+    assert np.all(np.abs(np.degrees(dpsi)) < 3.0), np.degrees(dpsi)
+
+
+def test_inconsistent_keypoints_fall_back_to_the_box(camera) -> None:
+    """Keypoints scattered at random over the box agree with no pose: the fit is rejected
+    and the box fix (coarse, σ 1.5 m) is used instead of a confident wrong position."""
+    rng = np.random.default_rng(5)
+    kp, boxes = synth(camera, [(1.0, 30.0, 1.0)], ["car"], rng)
+    b = boxes[0]
+    kp[0] = np.column_stack([rng.uniform(b[0], b[2], 12), rng.uniform(b[1], b[3], 12)])
+    loc = localize(camera, kp, np.ones((1, 12)), ["car"], boxes)
+    assert not loc.from_keypoints[0]
+    assert loc.pos_std[0] >= 1.0 and np.isnan(loc.rmse_px[0])
+    assert np.linalg.norm(loc.xy[0] - [1.0, 30.0]) < 2.5
+
+
+def test_position_prior(camera) -> None:
+    """A tight position prior at the truth holds a noisy fit to it; a loose one leaves the
+    fit to the keypoints. Shapes and σ are checked."""
+    rng = np.random.default_rng(6)
+    truth = np.array([[2.0, 35.0]])
+    kp, boxes = synth(camera, [(2.0, 35.0, 1.2)], ["car"], rng, noise_px=2.0)
+    free = localize(camera, kp, np.ones((1, 12)), ["car"], boxes)
+    held = localize(camera, kp, np.ones((1, 12)), ["car"], boxes,
+                    position_prior=truth, position_prior_std=np.array([0.005]))
+    assert np.linalg.norm(held.xy[0] - truth[0]) < 0.01
+    loose = localize(camera, kp, np.ones((1, 12)), ["car"], boxes,
+                     position_prior=truth + 50.0, position_prior_std=np.array([100.0]))
+    assert np.linalg.norm(loose.xy[0] - free.xy[0]) < 0.05
+    with pytest.raises(InputError, match="position_prior_std"):
+        localize(camera, kp, np.ones((1, 12)), ["car"], boxes, position_prior=truth)
+    with pytest.raises(InputError, match="position_prior expected"):
+        localize(camera, kp, np.ones((1, 12)), ["car"], boxes, position_prior=np.zeros(2),
+                 position_prior_std=np.ones(1))
+    with pytest.raises(InputError, match="heading_prior"):
+        localize(camera, kp, np.ones((1, 12)), ["car"], boxes, heading_prior=np.zeros(2))

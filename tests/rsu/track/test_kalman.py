@@ -135,3 +135,31 @@ def test_measurement_covariance_and_errors():
         GroundKalman("singer")
     with pytest.raises(ConfigError, match="valid: kalman-ca, kalman-cv, seed003"):
         create_motion_filter("particle")
+
+
+def test_innovation_gate_damps_an_outlier_and_follows_a_real_jump():
+    """A stationary object fixed to 0.1 m, then one fix 5 m off: the gated filter (3σ)
+    moves a few times less than the plain one. When the object really is elsewhere from
+    then on, the gated filter is within 0.3 m of it after 2 s (its covariance grows while
+    the fixes disagree)."""
+    rng = np.random.default_rng(7)
+    plain, gated = GroundKalman("cv"), GroundKalman("cv", gate=3.0)
+    t = 0.0
+    for k in range(50):
+        t = k / 10
+        z = rng.normal(0.0, 0.1, 2)
+        plain.update(t, z, 0.1)
+        gated.update(t, z, 0.1)
+    assert gated.n_gated <= 2  # 3σ: an in-distribution fix is rarely down-weighted
+    before = gated.n_gated
+    t += 0.1
+    sp, sg = plain.update(t, [5.0, 0.0], 0.1), gated.update(t, [5.0, 0.0], 0.1)
+    jump_plain, jump_gated = math.hypot(sp.x, sp.y), math.hypot(sg.x, sg.y)
+    assert gated.n_gated == before + 1
+    assert jump_gated < jump_plain / 3, (jump_gated, jump_plain)
+    for _ in range(20):
+        t += 0.1
+        s = gated.update(t, np.array([5.0, 0.0]) + rng.normal(0.0, 0.1, 2), 0.1)
+    assert math.hypot(s.x - 5.0, s.y) < 0.3, s
+    with pytest.raises(ConfigError, match="gate"):
+        GroundKalman(gate=0.0)
