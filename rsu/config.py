@@ -53,7 +53,8 @@ class PreprocessConfig(BaseModel):
 class DetectorConfig(BaseModel):
     model_config = _STRICT
     spec: str = Field(
-        "motion", min_length=1, description="KIND[:MODEL]: motion, fastestdet[:PATH], yolo:PATH."
+        "motion", min_length=1,
+        description="KIND[:MODEL]: motion, centernet[:PATH], fastestdet[:PATH], yolo:PATH.",
     )
     conf_threshold: float | None = Field(
         None, ge=0, le=1, description="Minimum detection confidence (detector default if unset)."
@@ -120,6 +121,18 @@ class TrackingConfig(BaseModel):
         "ca", description="Ground filter: constant velocity, constant acceleration, seed-003."
     )
     max_age_s: float = Field(1.0, gt=0, le=30, description="Drop a lost track after this, s.")
+    high_threshold: float | None = Field(
+        None, ge=0, le=1, description="ByteTrack first-stage detection score (None: the "
+        "detector's recommendation, else 0.5).",
+    )
+    low_threshold: float | None = Field(
+        None, ge=0, le=1, description="ByteTrack second-stage minimum score (None: the "
+        "detector's recommendation, else 0.1).",
+    )
+    new_track_threshold: float | None = Field(
+        None, ge=0, le=1, description="Score a detection needs to start a track (None: the "
+        "detector's recommendation, else high_threshold + 0.1).",
+    )
 
 
 class ZenohConfig(BaseModel):

@@ -48,8 +48,17 @@ def run_demo(
     workdir: str | Path | None = None,
     realtime: bool = True,
     keypoints: Any = None,
+    detector: str | None = None,
 ) -> dict[str, Any]:
-    """Run the demo and return its summary (see the module docstring)."""
+    """Run the demo and return its summary (see the module docstring).
+
+    ``detector``: a ``KIND[:MODEL]`` spec; default the shipped simulator-trained CenterNet
+    (``motion`` if the model file is missing from this build).
+    """
+    if detector is None:
+        from rsu.detect.centernet import DEFAULT_MODEL
+
+        detector = "centernet" if DEFAULT_MODEL.is_file() else "motion"
     from server.config import ServerConfig
     from server.service import BackOffice
 
@@ -82,6 +91,7 @@ def run_demo(
             "storage": {"path": str(work / "edge.db")},
             "backhaul": {"url": base, "token": DEMO_TOKEN},
             "calibration": {"refine_every_s": 2.0},
+            "detector": {"spec": detector},
         }, "demo")
         scorer = Scorer(source.sim.camera, conflicts=list(source.sim.conflicts))
         sent = {"objects": 0, "warnings": 0}
@@ -114,6 +124,7 @@ def run_demo(
         archive = _get(f"{base}/api/v1/archive?rsu_id=demo-rsu")
     summary = {
         "scenario": scenario,
+        "detector": detector,
         "duration_s": duration_s,
         "wall_s": time.monotonic() - t_start,
         "frames_processed": frames,

@@ -8,7 +8,9 @@ then mapped to the truth id it matched most often. Figures:
 * position RMSE of localised objects within ``max_range_m`` of the camera, with the truth
   expressed in the true camera's scene frame (origin below the camera, y along the optical
   axis) — the frame the pipeline reports in;
-* speed MAE of objects whose track is at least ``settle_s`` old;
+* speed MAE of objects whose track is at least ``settle_s`` old, at any range and (second
+  figure) within ``max_range_m``;
+* identity switches (CLEAR-MOT: a true user matched to a different track than last time);
 * conflicts: a true conflict (minimum TTC < ``ttc_s``, or PET < ``pet_s``) is a target when
   it was observable: in some scored frame within ``window_s`` of its time both road users
   were in the camera's view (a truth box) and — for TTC — their true TTC in that frame was
@@ -99,6 +101,11 @@ class Scorer:
     pedestrians: set[int] = field(default_factory=set)
     first_seen: dict[int, float] = field(default_factory=dict)
     t0: float | None = None
+    #: per speed sample: was the user within ``max_range_m``
+    speed_near: list[bool] = field(default_factory=list)
+    #: truth id → the track it was last matched to; identity switches counted so far
+    last_track: dict[int, int] = field(default_factory=dict)
+    id_switches: int = 0
 
     def add(self, result: FrameResult) -> None:
         truth = result.frame.truth
@@ -125,14 +132,21 @@ class Scorer:
                 u = users[c]
                 self.track_votes[obj.id][u.id] += 1
                 frame_ids[int(obj.id)] = int(u.id)
+                # CLEAR-MOT identity switch: the user is now matched to another track.
+                prev = self.last_track.get(int(u.id))
+                if prev is not None and prev != int(obj.id):
+                    self.id_switches += 1
+                self.last_track[int(u.id)] = int(obj.id)
                 self.first_seen.setdefault(obj.id, t_rel)
                 if obj.x_m is None or obj.y_m is None:
                     continue
                 txy = scene_xy(self.true_camera, np.asarray(u.xy).reshape(1, 2))[0]
-                if np.hypot(*txy) <= self.max_range_m:
+                near = bool(np.hypot(*txy) <= self.max_range_m)
+                if near:
                     self.pos_err.append(float(np.hypot(obj.x_m - txy[0], obj.y_m - txy[1])))
                 if obj.speed_mps is not None and t_rel - self.first_seen[obj.id] >= self.settle_s:
                     self.speed_err.append(abs(obj.speed_mps - float(u.speed)))
+                    self.speed_near.append(near)
         if result.warnings is not None:
             for w in result.warnings.warnings:
                 if len(w.objects) == 2:
@@ -227,12 +241,18 @@ class Scorer:
     def summary(self, camera: Camera | None) -> dict[str, Any]:
         pe = np.asarray(self.pos_err)
         se = np.asarray(self.speed_err)
+        near = np.asarray(self.speed_near, bool)
         return {
             **self.calibration_errors(camera),
             "position_rmse_m": float(np.sqrt(np.mean(pe**2))) if pe.size else None,
             "position_samples": int(pe.size),
             "speed_mae_kmh": float(np.mean(se) * 3.6) if se.size else None,
             "speed_samples": int(se.size),
+            "speed_mae_kmh_within_range": (
+                float(np.mean(se[near]) * 3.6) if np.any(near) else None
+            ),
+            "id_switches": self.id_switches,
+            "truth_users_tracked": len(self.last_track),
             "detection_recall": self.matches / self.truth_seen if self.truth_seen else None,
             "conflicts": self.conflict_scores(),
         }

@@ -225,6 +225,32 @@ class FrameResult:
     messages: list[Message]
 
 
+def _track_thresholds(detector: Any, tracking: Any) -> dict[str, Any]:
+    """ByteTrack score thresholds: the config's, else the detector's ``track_thresholds``
+    (``{"high_threshold": ..., ...}``, through wrappers), else ByteTrack's defaults.
+
+    Score scales differ between detectors (a CenterNet peak of 0.35 is a sure vehicle, a
+    FastestDet score of 0.35 is not), so the detector recommends its own."""
+    rec: dict[str, float] = {}
+    d = detector
+    for _ in range(4):  # RoiFiltered / MotionGated wrap the real detector
+        if isinstance(getattr(d, "track_thresholds", None), dict):
+            rec = dict(d.track_thresholds)
+            break
+        d = getattr(d, "detector", None)
+        if d is None:
+            break
+    out: dict[str, Any] = {k: float(v) for k, v in rec.items()
+                           if k in ("high_threshold", "low_threshold", "new_track_threshold")}
+    if "fuse_score" in rec:  # IoU × score only suits detectors whose sure boxes score ~1
+        out["fuse_score"] = bool(rec["fuse_score"])
+    for k in ("high_threshold", "low_threshold", "new_track_threshold"):
+        v = getattr(tracking, k)
+        if v is not None:
+            out[k] = float(v)
+    return out
+
+
 def _touches_border(boxes: np.ndarray, size: tuple[int, int], margin: float = 2.0) -> np.ndarray:
     """(N,) True where a box (N, 4) px reaches within ``margin`` px of the image border."""
     w, h = size
@@ -289,7 +315,7 @@ class EdgePipeline:
         self.enhancer = ContrastEnhancer(c.preprocess.clahe,
                                          dark_threshold=c.preprocess.dark_luminance)
         self.stabilizer = Stabilizer() if c.preprocess.stabilize else None
-        self.tracker = ByteTracker()
+        self.tracker = ByteTracker(**_track_thresholds(detector, c.tracking))
         self.tracks: dict[int, TrackInfo] = {}
         self.templates = (
             load_templates(c.calibration.template) if c.calibration.template else TEMPLATES

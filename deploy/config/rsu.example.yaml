@@ -36,7 +36,8 @@ preprocess:
 
 detector:
   # KIND[:MODEL]: motion (weight-free), fastestdet[:PATH], yolo:PATH (ultralytics ONNX
-  # export). See deploy/JETSON_PI.md for the choice by hardware.
+  # export), centernet[:PATH] (shipped, trained on the simulator only: demos and tests,
+  # not real cameras). See deploy/JETSON_PI.md for the choice by hardware.
   spec: fastestdet:/var/lib/rsu/models/FastestDet.onnx
   # Minimum detection confidence 0-1; null = the detector's own default.
   conf_threshold: null
@@ -102,12 +103,21 @@ tracking:
   ground_model: ca
   # Drop a track not seen for this long, s.
   max_age_s: 1.0
+  # ByteTrack first-stage detection score; null = the detector's recommendation
+  # (centernet 0.3), else 0.5.
+  high_threshold: null
+  # Second-stage minimum score (low boxes only keep tracks alive); null = the detector's
+  # recommendation (centernet 0.15), else 0.1.
+  low_threshold: null
+  # Score a detection needs to start a track; null = the detector's recommendation
+  # (centernet 0.35), else high_threshold + 0.1.
+  new_track_threshold: null
 
 safety:
   # How far ahead road users are extrapolated, s (at least the longest TTC threshold).
   horizon_s: 5.0
   # Extrapolation for TTC/PET: cv, ca (seed 000's generalised TTC) or both (earlier contact).
-  motion_model: ca
+  motion_model: cv
   # Under ca a braking road user stops instead of reversing.
   stop_at_rest: true
   # TTC at or below this: warning, s.
@@ -116,6 +126,20 @@ safety:
   ttc_critical_s: 1.5
   # TTC at or below this: info, s (not below ttc_warning_s); null = no info level.
   ttc_info_s: null
+  # A TTC warning needs a contact certain within horizon_s for any relative-velocity error up
+  # to this (the reported TTC is the nominal one), m/s.
+  ttc_velocity_margin_mps: 0.3
+  # A predicted PET counts only when the second user reaches the conflict area within
+  # this, s (not above horizon_s).
+  pet_horizon_s: 3.0
+  # A pair's TTC / PET condition must hold this many consecutive frames before it warns.
+  confirm_frames: 3
+  # Road users seen for less than this take no part in TTC / PET warnings, s.
+  min_track_age_s: 0.5
+  # Below this speed a vehicle keeps the heading it last had at speed, m/s.
+  heading_hold_speed_mps: 2.0
+  # Slower than this a road user is predicted at rest for TTC / PET, m/s.
+  rest_speed_mps: 0.5
   # Post-encroachment time at or below this: warning, s.
   pet_warning_s: 1.5
   # PET at or below this: critical, s; null = PET is never critical.

@@ -15,6 +15,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="simulated seconds of traffic (default 60)")
     p.add_argument("--scenario", default="intersection", help="built-in scenario or YAML file")
     p.add_argument("--seed", type=int, default=0, help="simulation seed")
+    p.add_argument("--detector", metavar="KIND[:MODEL]", default=None,
+                   help="detector (default: the shipped simulator-trained centernet)")
     p.add_argument("--keep", metavar="DIR", help="keep the archive and edge store in DIR")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=run)
@@ -34,7 +36,8 @@ def run(args: argparse.Namespace) -> int:
 
     if not 1.0 <= args.duration <= 3600.0:
         raise CliError(f"--duration must be within 1..3600 s, got {args.duration}")
-    s = run_demo(args.duration, scenario=args.scenario, seed=args.seed, workdir=args.keep)
+    s = run_demo(args.duration, scenario=args.scenario, seed=args.seed, workdir=args.keep,
+                 detector=args.detector)
     if args.json:
         emit_json(s)
         return 0
@@ -49,7 +52,11 @@ def run(args: argparse.Namespace) -> int:
         ("tilt / roll error",
          f"{_fmt(s['tilt_error_deg'], ' deg')} / {_fmt(s['roll_error_deg'], ' deg')}"),
         ("position RMSE (<= 60 m)", _fmt(s["position_rmse_m"], " m")),
-        ("speed MAE", _fmt(s["speed_mae_kmh"], " km/h")),
+        ("speed MAE (all / <= 60 m)", f"{_fmt(s['speed_mae_kmh'], ' km/h')} / "
+                                      f"{_fmt(s['speed_mae_kmh_within_range'], ' km/h')}"),
+        ("detection recall / ID switches", f"{_fmt(s['detection_recall'])} / "
+                                           f"{s['id_switches']} ({s['truth_users_tracked']} "
+                                           f"users tracked)"),
         ("conflicts TTC<3s found", f"{c['found']} of {c['true_conflicts']} "
                                    f"(recall {_fmt(c['recall'])}, precision "
                                    f"{_fmt(c['precision'])})"),
@@ -59,7 +66,8 @@ def run(args: argparse.Namespace) -> int:
         ("latency p99 (frame -> publish)", _fmt(s["latency_p99_ms"], " ms", 1)),
     ]
     width = max(len(r[0]) for r in rows)
-    sys.stdout.write(f"rsu demo: {s['scenario']}, {s['duration_s']:.0f} s of simulated traffic\n")
+    sys.stdout.write(f"rsu demo: {s['scenario']}, {s['duration_s']:.0f} s of simulated traffic, "
+                     f"detector {s['detector']}\n")
     for name, value in rows:
         sys.stdout.write(f"  {name.ljust(width)}  {value}\n")
     return 0

@@ -25,6 +25,7 @@ SUBCOMMANDS: tuple[str, ...] = (
     "calibrate",
     "simulate",
     "keypoints",
+    "detector",
     "run",
     "demo",
     "bench",

@@ -62,6 +62,7 @@ _REGISTRY: dict[str, DetectorFactory | str] = {
     "motion": "rsu.detect.motion:create",
     "fastestdet": "rsu.detect.fastestdet:create",
     "yolo": "rsu.detect.yolo:create",
+    "centernet": "rsu.detect.centernet:create",
 }
 
 

@@ -50,6 +50,8 @@ class Simulation:
         seed: seeds demand, sizes, paints, textures and noise; equal seeds give equal runs.
         start_epoch: UTC epoch seconds of t = 0 (``FrameTruth.ts = start_epoch + t``); a fixed
             default keeps runs reproducible.
+        with_conflicts: find the true conflicts (False leaves :attr:`conflicts` empty and
+            saves a third of the set-up time, for frame generators).
 
     Attributes:
         camera: the nominal camera (sway is applied per frame on top).
@@ -59,7 +61,7 @@ class Simulation:
     """
 
     def __init__(self, scenario: Scenario | str | Path, seed: int = 0,
-                 start_epoch: float = 1767225600.0) -> None:
+                 start_epoch: float = 1767225600.0, *, with_conflicts: bool = True) -> None:
         if not isinstance(scenario, Scenario):
             scenario = load_scenario(scenario)
         self.scenario = scenario
@@ -83,7 +85,11 @@ class Simulation:
         self.tracks = TrafficSim(self.layout, self.agents, scenario.duration, self.dt,
                                  np.random.default_rng((seed, 2)),
                                  scenario.traffic.auto_lane_change).run()
-        self.conflicts: list[Conflict] = find_conflicts(self.tracks, self.dt)
+        # The pairwise conflict search is a third of the set-up time; frame generators for
+        # detector training do not need it.
+        self.conflicts: list[Conflict] = (
+            find_conflicts(self.tracks, self.dt) if with_conflicts else []
+        )
         self.designed = self._designed_report()
         self.ground: GroundTexture = paint_layout(self.layout, np.random.default_rng((seed, 3)))
         self._bg_cache: tuple[NDArray[np.uint8], NDArray[np.float32]] | None = None

@@ -119,3 +119,32 @@ def test_warnings_map_with_the_frame_matches() -> None:
     # the ghost pair and the same-user pair count as false warned pairs
     assert (c["warned_pairs"], c["unmatched_warned_pairs"]) == (3, 2)
     assert c["precision"] == pytest.approx(1 / 3)
+
+
+def test_identity_switches_and_ranged_speed_are_counted() -> None:
+    """Hand-made frames: one user matched to track 1, then to track 2 (one switch), then 2
+    again (no switch); speed errors 1 m/s near and 3 m/s beyond the range."""
+    from types import SimpleNamespace as NS
+
+    import numpy as np
+
+    from calibration.camera import Camera
+    from rsu.evaluate import Scorer
+
+    cam = Camera.from_pose(f=1000, height=10, tilt=0.3, cx=640, cy=360)
+    sc = Scorer(cam, settle_s=0.0, max_range_m=60.0)
+
+    def frame(t, track, y, speed):
+        user = NS(id=7, box=np.array([100, 100, 200, 200.0]), xy=np.array([0.0, y]), speed=10.0,
+                  cls="car", kind="vehicle")
+        obj = NS(id=track, x_m=0.0, y_m=y, speed_mps=speed)
+        return NS(frame=NS(truth=NS(t=t, users=[user]), ts=1000.0 + t),
+                  objects=NS(objects=[obj]), detections=NS(xyxy=np.array([[100, 100, 200, 200]])),
+                  warnings=None)
+
+    for t, track, y, v in ((0.0, 1, 30.0, 11.0), (0.1, 2, 30.0, 11.0), (0.2, 2, 90.0, 13.0)):
+        sc.add(frame(t, track, y, v))
+    s = sc.summary(None)
+    assert s["id_switches"] == 1 and s["truth_users_tracked"] == 1
+    assert abs(s["speed_mae_kmh_within_range"] - 3.6) < 1e-9
+    assert abs(s["speed_mae_kmh"] - 3.6 * 5 / 3) < 1e-9

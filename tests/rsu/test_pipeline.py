@@ -153,3 +153,21 @@ def test_self_calibration_from_zero_on_simulated_traffic() -> None:
     assert abs(err["height_error_pct"]) < 3.0, err
     assert abs(err["tilt_error_deg"]) < 0.5, err
     pipe.close()
+
+
+def test_track_thresholds_come_from_config_then_detector() -> None:
+    from rsu.pipeline import _track_thresholds
+
+    class Net:
+        def __init__(self) -> None:
+            self.track_thresholds = {"high_threshold": 0.3, "low_threshold": 0.1,
+                                     "new_track_threshold": 0.35, "fuse_score": False}
+
+    class Wrapper:  # like RoiFiltered / MotionGated
+        detector = Net()
+
+    cfg = validate_config({"tracking": {"high_threshold": 0.4}}, "test").tracking
+    assert _track_thresholds(Wrapper(), cfg) == {
+        "high_threshold": 0.4, "low_threshold": 0.1, "new_track_threshold": 0.35,
+        "fuse_score": False}
+    assert _track_thresholds(object(), validate_config({}, "test").tracking) == {}

@@ -18,11 +18,13 @@ def run(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
 def test_help_lists_every_subcommand() -> None:
     out = run("--help")
     assert out.returncode == 0
-    for name in ("calibrate", "simulate", "keypoints", "run", "demo", "bench", "doctor"):
+    for name in ("calibrate", "simulate", "keypoints", "detector", "run", "demo", "bench",
+                 "doctor"):
         assert name in out.stdout
 
 
-@pytest.mark.parametrize("cmd", [["run"], ["demo"], ["bench", "pipeline"], ["calibrate", "points"]])
+@pytest.mark.parametrize("cmd", [["run"], ["demo"], ["bench", "pipeline"], ["calibrate", "points"],
+                                 ["detector", "train"]])
 def test_subcommand_help(cmd) -> None:
     out = run(*cmd, "--help")
     assert out.returncode == 0 and "usage:" in out.stdout

@@ -34,8 +34,8 @@ class FixedBoxes:
 
 
 def test_registry_lists_every_valid_name():
-    assert {"motion", "fastestdet", "yolo"} <= set(available_detectors())
-    with pytest.raises(ConfigError, match="valid kinds: fastestdet, motion, yolo"):
+    assert {"motion", "centernet", "fastestdet", "yolo"} <= set(available_detectors())
+    with pytest.raises(ConfigError, match="valid kinds: centernet, fastestdet, motion, yolo"):
         create_detector("ssd:model.onnx")
     with pytest.raises(ConfigError, match="KIND"):
         create_detector("")

@@ -1,0 +1,132 @@
+"""The CenterNet detector: decoding, frame sets, targets, and the shipped model on a
+simulated frame it never saw."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from rsu.detect.centernet import DEFAULT_MODEL, CenterNetDetector, decode_centernet
+from rsu.detect.simframes import DET_CLASSES, FRAME_SIZE, FrameSet, FrameTargets
+from rsu.detections import CLASS_IDS, box_iou
+from rsu.errors import ConfigError, InputError, ModelError
+
+W, H = FRAME_SIZE
+GH, GW = H // 4, W // 4
+
+
+def _outputs(objs: list[tuple[int, float, float, float, float, float]]) -> tuple[np.ndarray, ...]:
+    """Network outputs encoding (class, score, cx, cy, w, h) objects in input pixels."""
+    peaks = np.zeros((1, len(DET_CLASSES), GH, GW), np.float32)
+    reg = np.zeros((1, 4, GH, GW), np.float32)
+    for c, s, cx, cy, w, h in objs:
+        ix, iy = int(cx / 4), int(cy / 4)
+        peaks[0, c, iy, ix] = s
+        reg[0, :, iy, ix] = [math.log(w / 4), math.log(h / 4), cx / 4 - ix, cy / 4 - iy]
+    return peaks, reg
+
+
+def test_decode_recovers_boxes_in_frame_pixels() -> None:
+    peaks, reg = _outputs([(0, 0.9, 100.5, 200.25, 40, 24), (1, 0.6, 300, 80, 8, 20),
+                           (0, 0.1, 500, 100, 30, 30)])
+    d = decode_centernet(peaks, reg, (1280, 720), score_threshold=0.3)
+    assert len(d) == 2  # the 0.1 peak is below the threshold
+    sx, sy = 1280 / W, 720 / H
+    want = np.array([[80.5 * sx, 188.25 * sy, 120.5 * sx, 212.25 * sy],
+                     [296 * sx, 70 * sy, 304 * sx, 90 * sy]])
+    np.testing.assert_allclose(d.xyxy, want, atol=1e-3)
+    assert list(d.class_id) == [CLASS_IDS["vehicle"], CLASS_IDS["pedestrian"]]
+    np.testing.assert_allclose(d.confidence, [0.9, 0.6], atol=1e-6)
+
+
+def test_decode_suppresses_double_peaks_and_clips() -> None:
+    peaks, reg = _outputs([(0, 0.9, 100, 100, 60, 40), (0, 0.8, 104, 100, 60, 40),
+                           (0, 0.7, 570, 310, 40, 40)])
+    d = decode_centernet(peaks, reg, (W, H))
+    assert len(d) == 2
+    assert d.xyxy[:, 2].max() <= W and d.xyxy[:, 3].max() <= H
+
+
+def test_decode_rejects_wrong_shapes() -> None:
+    with pytest.raises(ModelError, match="CenterNet outputs"):
+        decode_centernet(np.zeros((1, 3, 8, 8)), np.zeros((1, 4, 8, 8)), (W, H))
+
+
+def test_frame_set_round_trip_and_corrupt_file(tmp_path) -> None:
+    rng = np.random.default_rng(0)
+    import cv2
+
+    imgs = [rng.integers(0, 255, (H, W, 3), dtype=np.uint8) for _ in range(2)]
+    fs = FrameSet(
+        [cv2.imencode(".jpg", im)[1].tobytes() for im in imgs],
+        [FrameTargets(np.array([[1, 2, 30, 40]], np.float32), np.array([0]), np.array([False])),
+         FrameTargets(np.zeros((0, 4), np.float32), np.zeros(0, np.int64), np.zeros(0, bool))],
+        ["highway", "curve"],
+    )
+    fs.save(tmp_path / "f.npz")
+    back = FrameSet.load(tmp_path / "f.npz")
+    assert len(back) == 2 and back.scenario == ["highway", "curve"]
+    np.testing.assert_array_equal(back.targets[0].boxes, fs.targets[0].boxes)
+    assert back.image(1).shape == (H, W, 3)
+    (tmp_path / "bad.npz").write_bytes(b"not a zip")
+    with pytest.raises(InputError, match="not a frame set"):
+        FrameSet.load(tmp_path / "bad.npz")
+
+
+def test_missing_or_corrupt_model_names_the_file(tmp_path) -> None:
+    with pytest.raises(ModelError, match="not found"):
+        CenterNetDetector(tmp_path / "none.onnx")
+    bad = tmp_path / "bad.onnx"
+    bad.write_bytes(b"\x00garbage")
+    with pytest.raises(ModelError, match=r"bad\.onnx"):
+        CenterNetDetector(bad)
+    with pytest.raises(ConfigError, match="score_threshold"):
+        CenterNetDetector(score_threshold=1.5)
+
+
+@pytest.fixture(scope="module")
+def held_out_frames():
+    """Intersection frames at the scenario's own camera, traffic seed 0 (training used
+    other seeds and randomised cameras)."""
+    from rsu.sim.simulation import Simulation
+
+    sim = Simulation("intersection", seed=0, with_conflicts=False)
+    return [sim.render_layers(t) for t in (30.0, 40.0, 50.0)]
+
+
+@pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="shipped detector model not built")
+def test_shipped_model_finds_the_visible_road_users(held_out_frames) -> None:
+    from rsu.detect.simframes import frame_targets
+
+    det = CenterNetDetector(score_threshold=0.3)
+    hits = n = stray = 0
+    for img, truth, depth in held_out_frames:
+        tg = frame_targets(truth, depth, 1.0)
+        side = np.maximum(tg.boxes[:, 2] - tg.boxes[:, 0], tg.boxes[:, 3] - tg.boxes[:, 1])
+        want = tg.boxes[~tg.ignore & (tg.cls == 0) & (side >= 40)]
+        d = det.detect(img)
+        veh = d.xyxy[d.class_id == CLASS_IDS["vehicle"]]
+        n += len(want)
+        if len(veh) and len(want):
+            hits += int((box_iou(want, veh).max(axis=1) >= 0.5).sum())
+        if len(veh):
+            stray += int((box_iou(veh, tg.boxes).max(axis=1) < 0.3).sum())
+    assert n >= 20
+    # Regression figure: DETECTOR_CARD.md's test-set recall for vehicles ≥ 40 px is
+    # ≈ 0.8; allow 0.1 for these three frames.
+    assert hits / n >= 0.7, f"found {hits} of {n} vehicles"
+    assert stray <= 2 * len(held_out_frames)
+
+
+def test_randomised_clip_frames_have_targets_inside_the_frame() -> None:
+    from rsu.detect.simframes import iter_clip_frames
+
+    # Clip 1 cycles to the highway scenario (cheapest to simulate).
+    img, tg, name = next(iter_clip_frames(5, 1, frames_per_clip=1))
+    assert name == "highway" and img.shape == (H, W, 3)
+    assert len(tg.cls) >= 1 and set(tg.cls.tolist()) <= {0, 1}
+    b = tg.boxes
+    assert np.all((b[:, 0] >= 0) & (b[:, 2] <= W + 1e-3) & (b[:, 1] >= 0) & (b[:, 3] <= H + 1e-3))
+    assert np.all((b[:, 2] > b[:, 0]) & (b[:, 3] > b[:, 1]))
