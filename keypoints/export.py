@@ -25,29 +25,50 @@ from torch import nn
 
 from keypoints.crop import DEFAULT_MARGIN
 from keypoints.gnn import KeypointGraph, denormalise_xy, normalise_xy
-from keypoints.hourglass import KeypointHourglass
+from keypoints.hourglass import KeypointHourglass, soft_argmax
 from keypoints.infer import FORMAT_VERSION, OUTPUT_NAMES
-from keypoints.schema import KEYPOINT_NAMES, VEHICLE_CLASSES
+from keypoints.schema import KEYPOINT_NAMES, VEHICLE_CLASSES, flip_permutation
 
 log = logging.getLogger(__name__)
 
 
 class KeypointModel(nn.Module):
-    """Hourglass and graph network chained; outputs as listed in the module docstring."""
+    """Hourglass and graph network chained; outputs as listed in the module docstring.
 
-    def __init__(self, hourglass: KeypointHourglass, graph: KeypointGraph):
+    ``flip_test``: also run the hourglass on the mirrored crop, mirror its heat maps back
+    (left/right keypoints swapped) and average them, and the class logits, before decoding
+    — horizontal-flip test-time augmentation, one more hourglass pass per vehicle.
+    """
+
+    def __init__(self, hourglass: KeypointHourglass, graph: KeypointGraph,
+                 flip_test: bool = False):
         super().__init__()
         self.hourglass = hourglass
         self.graph = graph
         self.size = hourglass.config.input_size
+        self.flip_test = bool(flip_test)
+        self.register_buffer("perm", torch.tensor(flip_permutation(), dtype=torch.long),
+                             persistent=False)
+
+    def _hourglass(self, image: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        o = self.hourglass(image)
+        if not self.flip_test:
+            return o["xy"], o["conf"], o["class_logits"]
+        f = self.hourglass(torch.flip(image, dims=[3]))
+        # Mirrored cell j is cell W-1-j: flipping the map back aligns the grids exactly.
+        heat = 0.5 * (o["heatmaps"][-1] + torch.flip(f["heatmaps"][-1], dims=[3])[:, self.perm])
+        cfg = self.hourglass.config
+        xy = soft_argmax(heat, cfg.beta, cfg.stem_stride)
+        conf = heat.amax(dim=(2, 3)).clamp(0.0, 1.0)
+        return xy, conf, 0.5 * (o["class_logits"] + f["class_logits"])
 
     def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        o = self.hourglass(image)
-        class_prob = torch.softmax(o["class_logits"], dim=-1)
-        g = self.graph(normalise_xy(o["xy"], self.size), o["conf"], class_prob)
+        hxy, conf, logits = self._hourglass(image)
+        class_prob = torch.softmax(logits, dim=-1)
+        g = self.graph(normalise_xy(hxy, self.size), conf, class_prob)
         xy = denormalise_xy(g["xy_norm"], self.size)
         vis_prob = torch.softmax(g["vis_logits"], dim=-1)
-        return xy, o["xy"], o["conf"], vis_prob, class_prob
+        return xy, hxy, conf, vis_prob, class_prob
 
 
 def export_onnx(
@@ -56,9 +77,13 @@ def export_onnx(
     path: str | Path,
     margin: float = DEFAULT_MARGIN,
     extra_metadata: dict[str, str] | None = None,
+    flip_test: bool = False,
 ) -> Path:
-    """Write the chained model to ``path`` (opset 17, dynamic batch); returns the path."""
-    model = KeypointModel(hourglass.eval(), graph.eval()).eval()
+    """Write the chained model to ``path`` (opset 17, dynamic batch); returns the path.
+
+    ``flip_test`` builds horizontal-flip test-time augmentation into the graph
+    (:class:`KeypointModel`)."""
+    model = KeypointModel(hourglass.eval(), graph.eval(), flip_test).eval()
     size = model.size
     dummy = torch.rand(2, 3, size, size) * 255
     out = Path(path)
@@ -80,6 +105,7 @@ def export_onnx(
         "margin": repr(float(margin)),
         "classes": json.dumps(list(VEHICLE_CLASSES)),
         "keypoints": json.dumps(list(KEYPOINT_NAMES)),
+        "flip_test": str(bool(flip_test)).lower(),
         **(extra_metadata or {}),
     }
     for k, v in meta.items():
@@ -92,12 +118,13 @@ def export_onnx(
 
 
 def parity(
-    hourglass: KeypointHourglass, graph: KeypointGraph, path: str | Path, images: np.ndarray
+    hourglass: KeypointHourglass, graph: KeypointGraph, path: str | Path, images: np.ndarray,
+    flip_test: bool = False,
 ) -> dict[str, float]:
     """Max |torch - onnxruntime| per output for ``images`` (N, S, S, 3) uint8 BGR."""
     import onnxruntime as ort
 
-    model = KeypointModel(hourglass.eval(), graph.eval()).eval()
+    model = KeypointModel(hourglass.eval(), graph.eval(), flip_test).eval()
     x = np.ascontiguousarray(images.transpose(0, 3, 1, 2), dtype=np.float32)
     with torch.no_grad():
         ref = [t.numpy() for t in model(torch.from_numpy(x))]

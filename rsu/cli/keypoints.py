@@ -82,6 +82,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--json", action="store_true")
     t.set_defaults(func=_map_errors(cmd_train))
 
+    x = kp_sub.add_parser("export", help="ONNX from a trained OUT/model.pt (needs torch)")
+    x.add_argument("checkpoint", type=Path, help="model.pt written by train")
+    x.add_argument("--out", type=Path, required=True, help="ONNX file to write")
+    x.add_argument("--flip-test", action="store_true",
+                   help="build horizontal-flip test-time augmentation into the graph")
+    x.add_argument("--parity", type=int, default=64, metavar="N",
+                   help="check torch/onnxruntime parity on N validation-like crops (0: skip)")
+    x.set_defaults(func=_map_errors(cmd_export))
+
     e = kp_sub.add_parser("eval", help="PCK of the model on labelled crops")
     e.add_argument("data", help="sim:N[:SEED], a crops folder or coco:FILE.json[:LAYOUT]")
     e.add_argument("--model", type=Path, default=None, help="ONNX model (default: shipped)")
@@ -120,6 +129,34 @@ def cmd_predict(args: argparse.Namespace) -> int:
             print(f"vehicle {i}: {v['class']} ({v['class_score']:.2f}) box {v['box']}")
             for name, (u, w, s) in zip(KEYPOINT_NAMES, v["keypoints"], strict=True):
                 print(f"  {name:>24} {u:8.1f} {w:8.1f}  score {s:.2f}")
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    try:
+        from keypoints.export import export_onnx, parity
+        from keypoints.train import load_trained
+    except ImportError as exc:
+        raise InputError(f"export needs torch and onnx ({exc})") from exc
+    if not args.checkpoint.is_file():
+        raise InputError(f"checkpoint {args.checkpoint} not found")
+    hg, graph, _ = load_trained(args.checkpoint)
+    path = export_onnx(hg, graph, args.out, flip_test=args.flip_test)
+    print(f"wrote {path} ({path.stat().st_size / 1e6:.2f} MB, flip test "
+          f"{'on' if args.flip_test else 'off'})")
+    if args.parity > 0:
+        import numpy as np
+
+        from rsu.sim.crops import iter_crops
+
+        size = hg.config.input_size
+        import cv2
+
+        imgs = np.stack([cv2.resize(c.image, (size, size), interpolation=cv2.INTER_AREA)
+                         for c in iter_crops(args.parity, seed=1000003, size=96)])
+        diff = parity(hg, graph, path, imgs, flip_test=args.flip_test)
+        print("max |torch - onnxruntime|: " + ", ".join(f"{k} {v:.2e}"
+                                                        for k, v in diff.items()))
     return 0
 
 

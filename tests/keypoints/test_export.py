@@ -44,3 +44,23 @@ def test_metadata_and_dynamic_batch(tiny):
         out = pred.run_crops(np.zeros((n, 64, 64, 3), np.uint8))
         assert out["xy"].shape == (n, 12, 2) and out["class_prob"].shape == (n, 6)
         np.testing.assert_allclose(out["class_prob"].sum(1), 1.0, atol=1e-5)
+
+
+def test_flip_test_export_is_mirror_equivariant(tiny, fake_crops, tmp_path):
+    """With flip test-time augmentation the hourglass answer for a mirrored crop is the
+    mirrored answer with left and right swapped, and the class does not change."""
+    from keypoints.schema import flip_permutation
+
+    hg, g, _ = tiny
+    path = export_onnx(hg, g, tmp_path / "flip.onnx", flip_test=True)
+    pred = KeypointPredictor(path)
+    assert pred.metadata["flip_test"] == "true"
+    images = stack_examples(fake_crops[:6], 64)["image"]
+    a = pred.run_crops(images)
+    b = pred.run_crops(np.ascontiguousarray(images[:, :, ::-1]))
+    mirrored = a["xy_hourglass"][:, list(flip_permutation())].copy()
+    mirrored[..., 0] = 63.0 - mirrored[..., 0]
+    np.testing.assert_allclose(b["xy_hourglass"], mirrored, atol=1e-3)
+    np.testing.assert_allclose(b["class_prob"], a["class_prob"], atol=1e-5)
+    diff = parity(hg, g, path, images, flip_test=True)
+    assert diff["xy"] <= 1e-3 and diff["class_prob"] <= 1e-4

@@ -19,9 +19,9 @@ HELD_OUT = "sim:300:2000003"  # training used seed 0, validation seed 1000003
 MARGIN = 0.02
 #: PCK@0.1 and class accuracy of the shipped model on HELD_OUT (see MODEL_CARD.md).
 COMMITTED = {
-    "visible": 0.937,
-    "occluded": 0.911,
-    "class_accuracy": 0.880,
+    "visible": 0.964,
+    "occluded": 0.947,
+    "class_accuracy": 0.927,
 }
 
 
