@@ -52,13 +52,13 @@ def run_demo(
 ) -> dict[str, Any]:
     """Run the demo and return its summary (see the module docstring).
 
-    ``detector``: a ``KIND[:MODEL]`` spec; default the shipped simulator-trained CenterNet
-    (``motion`` if the model file is missing from this build).
+    ``detector``: a ``KIND[:MODEL]`` spec, default ``motion``. The shipped simulator-trained
+    ``centernet`` finds far more road users (stopped ones too) but its looser boxes bias the
+    self-calibration (f +10 % after 60 s against −1 % with motion boxes, README), so it is
+    not the default yet.
     """
     if detector is None:
-        from rsu.detect.centernet import DEFAULT_MODEL
-
-        detector = "centernet" if DEFAULT_MODEL.is_file() else "motion"
+        detector = "motion"
     from server.config import ServerConfig
     from server.service import BackOffice
 

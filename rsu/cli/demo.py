@@ -16,7 +16,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--scenario", default="intersection", help="built-in scenario or YAML file")
     p.add_argument("--seed", type=int, default=0, help="simulation seed")
     p.add_argument("--detector", metavar="KIND[:MODEL]", default=None,
-                   help="detector (default: the shipped simulator-trained centernet)")
+                   help="detector (default motion; centernet = the shipped simulator-trained net)")
     p.add_argument("--keep", metavar="DIR", help="keep the archive and edge store in DIR")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=run)

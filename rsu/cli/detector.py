@@ -51,6 +51,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = d_sub.add_parser("eval", help="recall / precision / AP@0.5 on a frame set")
     p.add_argument("--frames", type=Path, required=True)
     p.add_argument("--model", type=Path, default=None, help="ONNX (default: shipped)")
+    p.add_argument("--score", type=float, default=0.3,
+                   help="score threshold for recall/precision (AP uses every box above it)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_eval)
 
@@ -104,6 +106,7 @@ def _eval(args: argparse.Namespace) -> int:
     from rsu.bench.report import emit
     from rsu.detect.centernet import CenterNetDetector, score_frames
 
-    res = score_frames(CenterNetDetector(args.model), _load([args.frames]))
+    res = score_frames(CenterNetDetector(args.model, score_threshold=args.score),
+                       _load([args.frames]))
     emit(res, _table(res), args.json)
     return 0
