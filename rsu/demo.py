@@ -54,7 +54,7 @@ def run_demo(
 
     ``detector``: a ``KIND[:MODEL]`` spec, default ``motion``. The shipped simulator-trained
     ``centernet`` finds far more road users (stopped ones too) but its looser boxes bias the
-    self-calibration (f +10 % after 60 s against −1 % with motion boxes, README), so it is
+    self-calibration (f +8 % after 60 s against −1 % with motion boxes, README), so it is
     not the default yet.
     """
     if detector is None:

@@ -114,9 +114,9 @@ def test_shipped_model_finds_the_visible_road_users(held_out_frames) -> None:
         if len(veh):
             stray += int((box_iou(veh, tg.boxes).max(axis=1) < 0.3).sum())
     assert n >= 20
-    # Regression figure: the shipped model finds 20 of these 34 (0.59; queued, partly
+    # Regression figure: the shipped model finds 22 of these 34 (0.65; queued, partly
     # hidden vehicles are most of the misses, DETECTOR_CARD.md); a worse model fails.
-    assert hits / n >= 0.5, f"found {hits} of {n} vehicles"
+    assert hits / n >= 0.55, f"found {hits} of {n} vehicles"
     assert stray <= 2 * len(held_out_frames)
 
 
