@@ -26,14 +26,13 @@ import cv2
 import numpy as np
 
 from rsu.detect.base import check_frame, nms, onnx_session
-from rsu.detect.simframes import DET_CLASSES, FRAME_SIZE, FrameSet
+from rsu.detect.simframes import DET_CLASSES, FRAME_SIZE, STRIDE, FrameSet
 from rsu.detections import CLASS_IDS, Detections, box_iou
 from rsu.errors import ConfigError, ModelError
 
 log = logging.getLogger(__name__)
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "keypoints" / "models" / "detector.onnx"
-STRIDE = 4
 _CLASS_IDS = np.array([CLASS_IDS[c] for c in DET_CLASSES], np.int64)
 
 

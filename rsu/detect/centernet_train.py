@@ -29,11 +29,10 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from rsu.detect.simframes import DET_CLASSES, FRAME_SIZE, FrameSet, FrameTargets
+from rsu.detect.simframes import DET_CLASSES, FRAME_SIZE, STRIDE, FrameSet, FrameTargets
 
 log = logging.getLogger(__name__)
 
-STRIDE = 4
 
 
 def _cbr(cin: int, cout: int, k: int = 3, s: int = 1, groups: int = 1) -> nn.Sequential:

@@ -31,6 +31,8 @@ log = logging.getLogger(__name__)
 DET_CLASSES: tuple[str, ...] = ("vehicle", "pedestrian")
 #: Stored frame size (W, H): the detector's input, 16:9 and a multiple of 32.
 FRAME_SIZE: tuple[int, int] = (576, 320)
+#: Output stride of the detector's heat map and regression (input pixels per cell).
+STRIDE = 4
 #: The built-in scenarios used for training clips.
 TRAIN_SCENARIOS: tuple[str, ...] = (
     "intersection", "highway", "curve", "hard_brake", "highway_night_rain", "pedestrian_turn",

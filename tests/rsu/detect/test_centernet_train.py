@@ -83,3 +83,31 @@ def test_onnx_export_matches_torch(tmp_path) -> None:
     # An untrained heat map is nearly flat, so float rounding can break a 3×3 tie
     # differently: allow a few cells kept by one side only.
     assert ((peaks_o > 0) != (pt > 0)).mean() < 0.005
+
+
+def test_training_pauses_resumes_and_restarts_its_schedule(tmp_path) -> None:
+    """``until_step`` checkpoints mid-schedule; a second call continues from there; a
+    changed step count continues the weights with a fresh schedule."""
+    import cv2
+
+    from rsu.detect.centernet_train import DetTrainConfig, train_detector
+    from rsu.detect.simframes import FrameSet
+
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 255, (320, 576, 3), dtype=np.uint8)
+    tg = FrameTargets(np.array([[100, 100, 160, 140]], np.float32), np.array([0]),
+                      np.array([False]))
+    frames = FrameSet([cv2.imencode(".jpg", img)[1].tobytes()] * 2, [tg, tg], ["a", "b"])
+    cfg = DetTrainConfig(steps=3, batch=2, crop=(64, 64))
+    train_detector(frames, tmp_path, cfg, progress=False, until_step=2)
+    ck = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
+    assert ck["step"] == 2 and ck["sched_for"] == 3 and ck["sched"]["total_steps"] == 3
+    train_detector(frames, tmp_path, cfg, progress=False)
+    ck = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
+    assert ck["step"] == 3 and ck["sched"]["_step_count"] == 4  # one schedule, not two
+    more = DetTrainConfig(steps=5, batch=2, crop=(64, 64))
+    summary = train_detector(frames, tmp_path, more, progress=False)
+    ck = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
+    assert ck["step"] == 5 and ck["sched_for"] == 5 and ck["sched"]["total_steps"] == 2
+    assert [h["step"] for h in summary["history"]] == [2, 3, 5]
+    assert (tmp_path / "detector.onnx").is_file()

@@ -126,6 +126,16 @@ def test_deterministic_by_seed():
     assert not np.array_equal(ia, ic)
 
 
+def test_without_conflicts_only_the_conflict_search_is_skipped():
+    sc = load_scenario("hard_brake").model_copy(update={"duration": 12.0})
+    full, bare = Simulation(sc, 2), Simulation(sc, 2, with_conflicts=False)
+    assert full.conflicts and bare.conflicts == []
+    assert full.tracks.keys() == bare.tracks.keys()
+    for k in full.tracks:
+        np.testing.assert_array_equal(full.tracks[k].xy, bare.tracks[k].xy)
+    np.testing.assert_array_equal(full.render_at(6.0)[0], bare.render_at(6.0)[0])
+
+
 def test_frames_and_truth_are_consistent():
     sc = load_scenario("highway").model_copy(update={"duration": 4.0})
     sim = Simulation(sc, 1)
