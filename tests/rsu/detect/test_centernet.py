@@ -130,3 +130,23 @@ def test_randomised_clip_frames_have_targets_inside_the_frame() -> None:
     b = tg.boxes
     assert np.all((b[:, 0] >= 0) & (b[:, 2] <= W + 1e-3) & (b[:, 1] >= 0) & (b[:, 3] <= H + 1e-3))
     assert np.all((b[:, 2] > b[:, 0]) & (b[:, 3] > b[:, 1]))
+
+
+@pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="shipped detector model not built")
+def test_detector_eval_cli_on_canonical_frames(tmp_path, capsys) -> None:
+    """``rsu detector frames --canonical`` output scored by ``rsu detector eval --json``."""
+    import json
+
+    from rsu.cli.main import main
+    from rsu.detect.simframes import generate_frames
+
+    # Clip 1 is the highway at its built-in camera (canonical: nothing randomised).
+    fs = generate_frames(1, 0, first_clip=1, frames_per_clip=2, randomise=False)
+    assert fs.scenario == ["highway", "highway"]
+    fs.save(tmp_path / "t.npz")
+    assert main(["detector", "eval", "--frames", str(tmp_path / "t.npz"), "--score", "0.3",
+                 "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    veh = res["vehicle"]
+    assert veh["targets"] == sum(int((~t.ignore & (t.cls == 0)).sum()) for t in fs.targets)
+    assert veh["targets"] >= 2 and veh["recall"] >= 0.5
