@@ -52,6 +52,10 @@ class KeypointPredictor:
         opts.intra_op_num_threads = threads
         opts.inter_op_num_threads = 1
         opts.log_severity_level = 3
+        # Idle workers spinning for work would steal the cores the detector and the rest
+        # of the pipeline need next (the detector ran 38 % slower after keypoints on 2
+        # cores with spinning on).
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
         try:
             self._session = ort.InferenceSession(
                 str(path), opts, providers=["CPUExecutionProvider"]

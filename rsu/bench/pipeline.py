@@ -38,6 +38,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seconds", type=float, default=10.0, help="clip length, s (default 10)")
     p.add_argument("--detector", default="fastestdet", help="detector spec (default fastestdet)")
     p.add_argument("--video", help="use this video file instead of rendering one")
+    p.add_argument("--keypoint-budget", type=int, default=None, metavar="N",
+                   help="keypoints.max_per_frame for the pipeline run (default: the config's)")
     p.set_defaults(func=cmd_bench)
 
 
@@ -69,7 +71,7 @@ def _decode_detect(path: Path, spec: str) -> dict[str, float]:
     det = create_detector(spec)
     cap = cv2.VideoCapture(str(path))
     n, t_dec, t_det = 0, 0.0, 0.0
-    t0 = time.perf_counter()
+    done: list[float] = []
     while True:
         a = time.perf_counter()
         ok, img = cap.read()
@@ -80,12 +82,21 @@ def _decode_detect(path: Path, spec: str) -> dict[str, float]:
         t_dec += b - a
         t_det += time.perf_counter() - b
         n += 1
-    wall = time.perf_counter() - t0
-    return {"frames": n, "fps": n / wall, "decode_ms": 1e3 * t_dec / n,
+        done.append(time.perf_counter())
+    return {"frames": n, "fps": _steady_fps(done), "decode_ms": 1e3 * t_dec / n,
             "detect_ms": 1e3 * t_det / n}
 
 
-def _pipeline(path: Path, spec: str, camera: Any) -> dict[str, Any]:
+def _steady_fps(done: list[float]) -> float:
+    """Frames per second between the first and the last frame's completion: the steady
+    rate, without model loading and the first inference's warm-up (both runs alike)."""
+    if len(done) < 2 or done[-1] <= done[0]:
+        return math.nan
+    return (len(done) - 1) / (done[-1] - done[0])
+
+
+def _pipeline(path: Path, spec: str, camera: Any, keypoint_budget: int | None = None
+              ) -> dict[str, Any]:
     from rsu.config import validate_config
     from rsu.service import EdgeService
     from rsu.sources import FileSource
@@ -103,17 +114,18 @@ def _pipeline(path: Path, spec: str, camera: Any) -> dict[str, Any]:
             "zenoh": {"enabled": False},
             "udp": {"targets": [{"host": "127.0.0.1", "port": rx.getsockname()[1]}]},
             "storage": {"path": str(Path(tmp) / "edge.db"), "snapshot_every_s": 0},
+            "keypoints": {"max_per_frame": keypoint_budget},
         }, "bench")
         counts = {"objects": 0, "keypoint_vehicles": 0}
+        done: list[float] = []
 
         def count(res: Any) -> None:
             counts["objects"] += len(res.objects.objects)
             counts["keypoint_vehicles"] += 0 if res.keypoints is None else len(res.keypoints)
+            done.append(time.perf_counter())
 
-        t0 = time.perf_counter()
         with EdgeService(cfg, source=FileSource(path), on_result=count) as svc:
             n = svc.run()
-            wall = time.perf_counter() - t0
             stage = dict(svc.pipeline.stage_ms)
             svc.queue.flush(5.0)
             lat = np.asarray(svc.latency_ms)
@@ -125,7 +137,7 @@ def _pipeline(path: Path, spec: str, camera: Any) -> dict[str, Any]:
     rx.close()
     return {
         "frames": n,
-        "fps": n / wall,
+        "fps": _steady_fps(done),
         "objects_per_frame": counts["objects"] / max(n, 1),
         "keypoint_vehicles_per_frame": counts["keypoint_vehicles"] / max(n, 1),
         "stage_ms": stage,
@@ -136,7 +148,8 @@ def _pipeline(path: Path, spec: str, camera: Any) -> dict[str, Any]:
     }
 
 
-def run_bench(scenario: str, seconds: float, spec: str, video: str | None) -> dict[str, Any]:
+def run_bench(scenario: str, seconds: float, spec: str, video: str | None,
+              keypoint_budget: int | None = None) -> dict[str, Any]:
     with tempfile.TemporaryDirectory(prefix="rsu-bench-clip-") as tmp:
         if video:
             path = Path(video)
@@ -148,11 +161,12 @@ def run_bench(scenario: str, seconds: float, spec: str, video: str | None) -> di
             path = Path(tmp) / "clip.mp4"
             camera, vehicles = render_clip(scenario, seconds, path)
         base = _decode_detect(path, spec)
-        full = _pipeline(path, spec, camera)
+        full = _pipeline(path, spec, camera, keypoint_budget)
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     return {
         "scenario": scenario,
         "detector": spec,
+        "keypoint_budget": keypoint_budget,
         "image_size": list(camera.image_size or ()),
         "vehicles_in_view_mean": vehicles,
         "decode_detect": base,
@@ -163,7 +177,12 @@ def run_bench(scenario: str, seconds: float, spec: str, video: str | None) -> di
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    res = run_bench(args.scenario, args.seconds, args.detector, args.video)
+    if args.keypoint_budget is not None and args.keypoint_budget < 1:
+        from rsu.errors import InputError
+
+        raise InputError(f"--keypoint-budget must be >= 1, got {args.keypoint_budget}")
+    res = run_bench(args.scenario, args.seconds, args.detector, args.video,
+                    args.keypoint_budget)
     rows = [{"stage": k, "ms": v} for k, v in res["pipeline"]["stage_ms"].items()]
     table = "\n".join([
         f"scene {res['scenario']} {res['image_size']}, detector {res['detector']}, "
