@@ -72,6 +72,17 @@ class KeypointConfig(BaseModel):
     min_box_px: float = Field(
         16.0, ge=4, le=2000, description="Smaller boxes get no keypoints (too few pixels)."
     )
+    refine: Literal["off", "calibration", "all"] = Field(
+        "calibration", description="Second keypoint pass re-cropped on the box the first "
+        "pass's keypoints imply (a loose detector box misframes the vehicle): for the "
+        "vehicles due to feed the self-calibration (cheap: 2 per track per s), for all "
+        "(twice the keypoint time), or off."
+    )
+    max_per_frame: int | None = Field(
+        4, ge=1, le=256, description="Keypoint budget: at most this many vehicles per frame "
+        "(those longest without keypoints first); the others coast on their ground filter "
+        "for the frame. None: every vehicle, every frame."
+    )
 
 
 class FixedCamera(BaseModel):
@@ -99,6 +110,27 @@ class CalibrationConfig(BaseModel):
     )
     observe_every_s: float = Field(
         0.5, ge=0, le=60, description="At most one observation per track per this many s."
+    )
+    keypoint_noise_fraction: float = Field(
+        0.02, ge=0, le=0.2, description="Keypoint noise the solver assumes, as a fraction of "
+        "each vehicle's keypoint extent (floor 1.5 px); 0: 1.5 px for every vehicle."
+    )
+    moved_residual_ratio: float = Field(
+        2.5, gt=1, le=20, description="The camera counts as moved when the newest vehicles' "
+        "median keypoint residual exceeds this multiple of the earlier vehicles' (network "
+        "keypoints vary by vehicle far more than a fixed noise: a false alarm discards "
+        "all but the newest vehicles)."
+    )
+    moved_size_change: float = Field(
+        0.15, gt=0, le=1, description="...or their median size factor differs from the "
+        "earlier vehicles' by more than this (log; a zoom shows here)."
+    )
+    moved_confirm: int = Field(
+        5, ge=1, le=100, description="...for this many new vehicles in a row."
+    )
+    min_box_agreement: float = Field(
+        0.7, ge=0, le=1, description="IoU an observation's box needs with the box its "
+        "keypoints imply (keypoints of a loosely boxed or hidden vehicle mislead the solver)."
     )
     refine_every_s: float = Field(
         2.0, gt=0, le=600, description="Background refinement period, s."

@@ -317,6 +317,64 @@ def _initial_pose(
     return psi, centre
 
 
+#: Where a vehicle's box lies around the hull of its 12 keypoints (left, top, right,
+#: bottom), as fractions of the hull's width or height: the box reaches the tyres' contact
+#: below the wheel-centre keypoints. Medians over the simulator's fully visible vehicles.
+HULL_TO_BOX = (0.025, 0.0, 0.02, 0.215)
+
+
+def _area(boxes: FloatArray) -> FloatArray:
+    return np.prod(np.clip(boxes[:, 2:] - boxes[:, :2], 0, None), axis=1)
+
+
+def implied_box(keypoints_px: FloatArray) -> FloatArray:
+    """(N, 4) the boxes x1, y1, x2, y2 px that N vehicles' keypoints (N, 12, 2) imply
+    (their hull widened by ``HULL_TO_BOX``); NaN keypoints are ignored, a vehicle with
+    fewer than 4 finite ones gets a NaN box.
+
+    Re-cropping a vehicle on this box (a second keypoint pass) frames it the way the
+    network was trained whatever the detector's box was: with the simulator-trained
+    CenterNet's loose boxes that took the self-calibration's f error after 60 s from
+    +8 % to +2 % (truth boxes: −0.2 to −0.8 %).
+    """
+    kp = np.asarray(keypoints_px, dtype=np.float64)
+    if kp.ndim != 3 or kp.shape[1:] != (12, 2):
+        raise InputError(f"implied_box: keypoints expected shape (N, 12, 2), got {kp.shape}")
+    ok = np.all(np.isfinite(kp), axis=2)
+    with np.errstate(invalid="ignore"):
+        lo = np.where(ok[..., None], kp, np.inf).min(axis=1)
+        hi = np.where(ok[..., None], kp, -np.inf).max(axis=1)
+        w, h = hi[:, 0] - lo[:, 0], hi[:, 1] - lo[:, 1]
+        el, et, er, eb = HULL_TO_BOX
+        box = np.column_stack([lo[:, 0] - el * w, lo[:, 1] - et * h,
+                               hi[:, 0] + er * w, hi[:, 1] + eb * h])
+    box[ok.sum(axis=1) < 4] = np.nan
+    return box
+
+
+def box_agreement(keypoints_px: FloatArray, boxes: FloatArray) -> FloatArray:
+    """(N,) IoU of each detection box (N, 4) with the box its keypoints (N, 12, 2) imply.
+
+    A quality signal for the keypoints that needs no labels: where the network found the
+    vehicle the box frames, the two agree (simulator, PCK@0.1 of keypoints: 0.95 above
+    0.7 against 0.49 below, with true boxes; 0.74-0.79 against 0.39-0.64 with the
+    CenterNet's). A loose, shifted or cut box, or a vehicle hidden behind another, lowers
+    it. A vehicle with fewer than 4 finite keypoints gets 0.
+    """
+    bx = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+    kp = np.asarray(keypoints_px, dtype=np.float64)
+    if kp.shape != (len(bx), 12, 2):
+        raise InputError(
+            f"box_agreement: keypoints expected shape ({len(bx)}, 12, 2), got {kp.shape}")
+    implied = implied_box(kp)
+    tl = np.maximum(implied[:, :2], bx[:, :2])
+    br = np.minimum(implied[:, 2:], bx[:, 2:])
+    with np.errstate(invalid="ignore"):
+        inter = np.prod(np.clip(br - tl, 0, None), axis=1)
+        iou = inter / (_area(implied) + _area(bx) - inter)
+    return np.where(np.isfinite(iou), iou, 0.0)
+
+
 def box_ground_points(camera: Camera, boxes: FloatArray) -> FloatArray:
     """(N, 2) ground points under the bottom-centre of boxes (N, 4) x1, y1, x2, y2 px."""
     bottom = np.column_stack([(boxes[:, 0] + boxes[:, 2]) / 2, boxes[:, 3]])

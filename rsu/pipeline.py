@@ -28,11 +28,11 @@ import numpy as np
 from calibration.camera import Camera
 from calibration.errors import CalibrationError
 from calibration.geo import GeoReference
-from calibration.selfcal import SelfCalibrator, VehicleObservation
+from calibration.selfcal import SelfCalConfig, SelfCalibrator, VehicleObservation
 from calibration.templates import TEMPLATES, VEHICLE_CLASSES, load_templates
 from rsu.config import RsuConfig
-from rsu.detections import Detections
-from rsu.localize import box_ground_points, localize
+from rsu.detections import Detections, box_iou
+from rsu.localize import box_agreement, box_ground_points, implied_box, localize
 from rsu.messages import (
     CalibrationMessage,
     Message,
@@ -197,6 +197,10 @@ class TrackInfo:
     heading: float = math.nan
     #: time of the last ground fix fed to the filter, s
     last_fix_t: float = -math.inf
+    #: time the keypoint network last saw this track, s
+    last_kp_t: float = -math.inf
+    #: time of this track's last second (re-cropped) keypoint pass, s
+    last_refine_t: float = -math.inf
 
     def vote(self, cls: str, score: float) -> None:
         self.class_votes[cls] = self.class_votes.get(cls, 0.0) + score
@@ -346,7 +350,12 @@ class EdgePipeline:
                 cam, version, info = initial_camera
                 self.camera.set(cam, version, "persisted", info)
             self.selfcal = SelfCalWorker(
-                SelfCalibrator(self.image_size, templates=dict(self.templates)),
+                SelfCalibrator(self.image_size, templates=dict(self.templates),
+                               config=SelfCalConfig(
+                                   sigma_fraction=c.calibration.keypoint_noise_fraction,
+                                   moved_ratio=c.calibration.moved_residual_ratio,
+                                   moved_scale=c.calibration.moved_size_change,
+                                   moved_confirm=c.calibration.moved_confirm)),
                 self._on_selfcal_version,
                 refine_every_s=c.calibration.refine_every_s,
             )
@@ -431,16 +440,35 @@ class EdgePipeline:
         kp_xy = np.full((n, 12, 2), np.nan)
         kp_score = np.zeros((n, 12))
         kps = None
+        agree = np.zeros(n)
+        deferred = np.zeros(n, bool)  # keypoints left to a later frame (budget)
         if self.keypoints is not None and np.any(is_kp):
             bw = boxes[:, 2] - boxes[:, 0]
             bh = boxes[:, 3] - boxes[:, 1]
             big = is_kp & (np.maximum(bw, bh) >= self.config.keypoints.min_box_px)
+            budget = self.config.keypoints.max_per_frame
+            if budget is not None and np.count_nonzero(big) > budget:
+                deferred = self._over_budget(big, tids, np.maximum(bw, bh), budget, frame.ts)
+                big &= ~deferred
             if np.any(big):
-                kps = self.keypoints.predict(image, boxes[big])
+                mode = self.config.keypoints.refine
+                due = np.zeros(n, bool)
+                if mode == "all":
+                    due = big.copy()
+                elif mode == "calibration" and self.selfcal is not None:
+                    # at most once per observation period per track, fed or not
+                    every = self.config.calibration.observe_every_s
+                    due = big & np.array([frame.ts - self._track(int(t), frame.ts).last_refine_t
+                                          >= every for t in tids], bool)
+                kps, crop_boxes = self._keypoints(image, boxes[big], due[big])
+                for row in np.flatnonzero(due):
+                    self._track(int(tids[row]), frame.ts).last_refine_t = frame.ts
                 kp_xy[big] = kps.xy
                 kp_score[big] = kps.score
+                agree[big] = box_agreement(kps.xy, crop_boxes)
                 for row, k in zip(np.flatnonzero(big), range(len(kps)), strict=True):
                     info = self._track(int(tids[row]), frame.ts)
+                    info.last_kp_t = frame.ts
                     info.vote(VEHICLE_CLASSES[int(kps.class_id[k])], float(kps.class_score[k]))
         t0 = lap("keypoints", t0)
         if to_ref is not None and n:
@@ -452,6 +480,7 @@ class EdgePipeline:
             kp_xy = flat.reshape(n, 12, 2)
 
         classes = []
+        class_sure = np.ones(n, bool)
         for i in range(n):
             info = self._track(int(tids[i]), frame.ts)
             voted = info.voted_class() if is_kp[i] else None
@@ -459,12 +488,17 @@ class EdgePipeline:
             # class from the keypoint network; bus/truck from COCO detectors stand.
             if voted is not None and names[i] in ("vehicle", "car"):
                 classes.append(voted)
-            elif names[i] == "vehicle":
+            elif names[i] in ("vehicle", "car"):
                 classes.append("car")
+                class_sure[i] = False  # "car" until the network's votes say otherwise
             else:
                 classes.append(names[i])
 
-        self._feed_selfcal(frame.ts, tids, classes, kp_xy, kp_score, is_kp)
+        # Only vehicles whose keypoints frame the same vehicle as their box, and whose
+        # class (so template) is settled, teach the camera: a bus fitted as a car until
+        # its votes add up would bias the size and so the focal length.
+        well_seen = is_kp & class_sure & (agree >= self.config.calibration.min_box_agreement)
+        self._feed_selfcal(frame.ts, tids, classes, kp_xy, kp_score, well_seen)
         t0 = lap("selfcal_feed", t0)
 
         camera, version = self.camera.get()
@@ -475,7 +509,9 @@ class EdgePipeline:
             # The heading a track last showed while clearly moving: a car stopped at a
             # light keeps it, where its filter's velocity heading is noise.
             prior = np.array([self.tracks[int(tids[i])].heading for i in range(n)])
-            veh = np.flatnonzero(is_kp)
+            # A vehicle whose keypoints were deferred coasts on its filter this frame
+            # rather than take a box-only fix (10x less precise).
+            veh = np.flatnonzero(is_kp & ~deferred)
             if len(veh):
                 loc = localize(camera, kp_xy[veh], kp_score[veh],
                                [classes[i] if classes[i] in self.templates else "car"
@@ -578,6 +614,42 @@ class EdgePipeline:
             self.tracks[tid] = info
         info.last_t = t
         return info
+
+    def _keypoints(self, image: np.ndarray, boxes: np.ndarray,
+                   refine: np.ndarray) -> tuple[Any, np.ndarray]:
+        """Keypoints of the vehicles in ``boxes`` (M, 4); those flagged in ``refine`` (M,)
+        get a second pass re-cropped on the box their first keypoints imply. Returns
+        (keypoints, the boxes of the last crops). A vehicle whose implied box drifted off
+        its detection (IoU < 0.3: onto a neighbour, typically) keeps its first pass."""
+        kps = self.keypoints.predict(image, boxes)
+        crop = np.asarray(boxes, np.float64).copy()
+        if not np.any(refine):
+            return kps, crop
+        hb = implied_box(np.asarray(kps.xy, np.float64))
+        ok = refine & np.all(np.isfinite(hb), axis=1)
+        ok[ok] = (hb[ok, 2] - hb[ok, 0] >= 2) & (hb[ok, 3] - hb[ok, 1] >= 2)
+        ok[ok] = np.diag(box_iou(hb[ok], crop[ok])) >= 0.3
+        if not np.any(ok):
+            return kps, crop
+        again = self.keypoints.predict(image, hb[ok])
+        rows = np.flatnonzero(ok)
+        merged = {name: np.array(getattr(kps, name), copy=True)
+                  for name in ("xy", "score", "visible", "class_id", "class_score", "box")}
+        for name, arr in merged.items():
+            arr[rows] = getattr(again, name)
+        crop[rows] = hb[rows]
+        return type(kps)(**merged), crop
+
+    def _over_budget(self, big: np.ndarray, tids: np.ndarray, side: np.ndarray, budget: int,
+                     t: float) -> np.ndarray:
+        """(N,) True for the rows of ``big`` whose keypoints wait for a later frame: all but
+        the ``budget`` tracks longest without keypoints (ties: the larger box first)."""
+        rows = np.flatnonzero(big)
+        last = np.array([self._track(int(tids[r]), t).last_kp_t for r in rows])
+        order = np.lexsort((-side[rows], last))
+        deferred = np.zeros(len(big), bool)
+        deferred[rows[order[budget:]]] = True
+        return deferred
 
     def _expire_tracks(self, t: float) -> None:
         ttl = self.config.tracking.max_age_s

@@ -74,7 +74,12 @@ class SelfCalConfig:
     """Settings of the self-calibrator (defaults suit 1-2 px keypoint noise).
 
     Attributes:
-        sigma_px: keypoint noise, px.
+        sigma_px: keypoint noise, px (the floor when ``sigma_fraction`` is set).
+        sigma_fraction: keypoint noise as a fraction of the vehicle's keypoint extent
+            (the diagonal of its visible keypoints' bounding box); a network's keypoint
+            errors grow with the crop it sees, so a near bus must not outweigh ten far
+            cars. Each observation's noise is ``max(sigma_px, sigma_fraction × extent)``;
+            0 (the default) keeps one noise level for all.
         size_prior_std: relative spread of vehicle size within a class (prior on the
             per-vehicle size factor ``s ~ N(1, std²)``).
         loss: robust loss: soft_l1, cauchy, huber or linear.
@@ -117,6 +122,7 @@ class SelfCalConfig:
     """
 
     sigma_px: float = 1.5
+    sigma_fraction: float = 0.0
     size_prior_std: float = 0.04
     loss: str = "soft_l1"
     f_scale: float = 2.0
@@ -243,8 +249,9 @@ class _Obs:
     track_id: int
     cls: str
     uv: FloatArray  # (12, 2)
-    weight: FloatArray  # (12,) score × plane weight, 0 = unseen
+    weight: FloatArray  # (12,) score × plane weight × (sigma_px / sigma)², 0 = unseen
     tmpl: FloatArray  # (12, 3)
+    sigma: float = 0.0  # this observation's keypoint noise, px (0: ``sigma_px``)
     pose: FloatArray | None = None
     inlier: NDArray[np.bool_] = field(default_factory=lambda: np.ones(NUM_KEYPOINTS, bool))
     active: bool = True
@@ -350,7 +357,14 @@ class SelfCalibrator:
             track = _Track()
             self._tracks[obs.track_id] = track
         weight = np.where(vis, obs.keypoints[:, 2] * self._plane_w, 0.0)
-        item = _Obs(obs.t, obs.track_id, obs.cls, obs.uv.copy(), weight, tmpl.keypoints)
+        sigma = self.config.sigma_px
+        if self.config.sigma_fraction > 0:
+            uv = obs.uv[vis]
+            extent = float(np.hypot(*(uv.max(axis=0) - uv.min(axis=0))))
+            sigma = max(sigma, self.config.sigma_fraction * extent)
+            weight = weight * (self.config.sigma_px / sigma) ** 2
+        item = _Obs(obs.t, obs.track_id, obs.cls, obs.uv.copy(), weight, tmpl.keypoints,
+                    sigma=sigma)
         if self._glob is not None:
             item.pose = self._closed_form_poses([item])[0]
         new_track = not track.obs
@@ -388,13 +402,12 @@ class SelfCalibrator:
             return err[0][vis].ravel()
 
         x0 = np.r_[item.pose, 0.0]
+        sigma = max(item.sigma, self.config.sigma_px)
         try:
-            sol = least_squares(
-                resid, x0, loss="soft_l1", f_scale=2.0 * self.config.sigma_px, max_nfev=30
-            )
+            sol = least_squares(resid, x0, loss="soft_l1", f_scale=2.0 * sigma, max_nfev=30)
         except ValueError:  # non-finite residuals at the start
             return math.inf, 0.0
-        norm = np.linalg.norm(sol.fun.reshape(-1, 2), axis=1)
+        norm = np.linalg.norm(sol.fun.reshape(-1, 2), axis=1) * (self.config.sigma_px / sigma)
         return float(np.median(norm)), float(sol.x[3])
 
     def _watch_for_move(self, item: _Obs) -> None:
@@ -509,7 +522,9 @@ class SelfCalibrator:
         if result is None:
             return self._estimate
         rmse = self._rmse(result)
-        if not np.isfinite(rmse) or rmse > self.config.max_rmse_sigmas * self.config.sigma_px:
+        sig = np.array([max(o.sigma, self.config.sigma_px) for o in items])[:, None]
+        rmse_sigmas = self._rmse_of(result.residual_px / sig)
+        if not np.isfinite(rmse_sigmas) or rmse_sigmas > self.config.max_rmse_sigmas:
             log.warning("self-calibration fit rejected (rmse %.2f px); re-bootstrapping", rmse)
             self._glob = None
             self._prior = None
@@ -656,9 +671,9 @@ class SelfCalibrator:
             )
             err, depth = reprojection(result.glob, result.poses, result.scales, full)
             norm = np.linalg.norm(err, axis=-1)
-            thr = cfg.outlier_sigmas * cfg.sigma_px
             changed = False
             for k, o in enumerate(items):
+                thr = cfg.outlier_sigmas * max(o.sigma, cfg.sigma_px)
                 inl = (o.weight > 0) & (norm[k] < thr) & (depth[k] > 0)
                 if not np.array_equal(inl, o.inlier & (o.weight > 0)):
                     changed = True
@@ -671,10 +686,14 @@ class SelfCalibrator:
         return result, items
 
     @staticmethod
-    def _rmse(result: FitResult) -> float:
-        """Inlier reprojection RMSE of a fit, px."""
-        vals = result.residual_px[np.isfinite(result.residual_px)]
+    def _rmse_of(residuals: FloatArray) -> float:
+        vals = residuals[np.isfinite(residuals)]
         return float(np.sqrt(np.mean(vals**2))) if vals.size else math.nan
+
+    @classmethod
+    def _rmse(cls, result: FitResult) -> float:
+        """Inlier reprojection RMSE of a fit, px."""
+        return cls._rmse_of(result.residual_px)
 
     def _marginalise_overflow(self) -> None:
         """Fold the oldest tracks beyond ``max_tracks`` into the prior on the camera."""

@@ -130,3 +130,58 @@ def test_position_prior(camera) -> None:
                  position_prior_std=np.ones(1))
     with pytest.raises(InputError, match="heading_prior"):
         localize(camera, kp, np.ones((1, 12)), ["car"], boxes, heading_prior=np.zeros(2))
+
+
+def _hull_keypoints(x1, y1, x2, y2):
+    """12 keypoints spanning exactly the rectangle (x1, y1)-(x2, y2)."""
+    kp = np.column_stack([np.linspace(x1, x2, 12), np.linspace(y1, y2, 12)])
+    kp[0], kp[1] = (x1, y2), (x2, y1)
+    return kp
+
+
+def test_implied_box_widens_the_keypoint_hull_by_the_stated_fractions() -> None:
+    from rsu.localize import HULL_TO_BOX, implied_box
+
+    kp = _hull_keypoints(100.0, 200.0, 300.0, 300.0)[None]
+    el, et, er, eb = HULL_TO_BOX
+    np.testing.assert_allclose(implied_box(kp)[0],
+                               [100 - 200 * el, 200 - 100 * et, 300 + 200 * er, 300 + 100 * eb])
+    few = kp.copy()
+    few[0, 3:] = np.nan  # 3 finite keypoints: no box
+    assert np.all(np.isnan(implied_box(few)[0]))
+    with pytest.raises(InputError, match="implied_box"):
+        implied_box(np.zeros((2, 11, 2)))
+
+
+def test_box_agreement_is_the_iou_with_the_implied_box() -> None:
+    from rsu.localize import box_agreement, implied_box
+
+    kp = _hull_keypoints(0.0, 0.0, 100.0, 50.0)[None].repeat(3, axis=0)
+    own = implied_box(kp[:1])[0]
+    w = own[2] - own[0]
+    shifted = own + np.array([w / 2, 0, w / 2, 0])  # half a box to the right: IoU 1/3
+    boxes = np.array([own, shifted, [500, 500, 600, 600]])
+    np.testing.assert_allclose(box_agreement(kp, boxes), [1.0, 1 / 3, 0.0], atol=1e-9)
+    kp[2] = np.nan
+    assert box_agreement(kp, boxes)[2] == 0.0
+
+
+def test_true_keypoints_imply_the_true_box_in_the_simulator() -> None:
+    """HULL_TO_BOX was measured on the simulator: its fully visible vehicles' true
+    keypoints must give back their true boxes (median IoU ≥ 0.85)."""
+    from rsu.localize import box_agreement
+    from rsu.sim.scenario import load_scenario
+    from rsu.sim.simulation import Simulation
+
+    sim = Simulation(load_scenario("intersection"), seed=3)
+    kps, boxes = [], []
+    for t in (12.0, 18.0, 24.0, 30.0):
+        _, truth = sim.render_at(t)
+        for u in truth.users:
+            if u.keypoints is not None and u.box is not None and np.all(
+                    np.asarray(u.visibility) > 0):
+                kps.append(u.keypoints)
+                boxes.append(u.box)
+    assert len(kps) >= 10
+    iou = box_agreement(np.array(kps), np.array(boxes))
+    assert np.median(iou) >= 0.85, np.percentile(iou, [10, 50, 90])

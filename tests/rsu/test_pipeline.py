@@ -171,3 +171,83 @@ def test_track_thresholds_come_from_config_then_detector() -> None:
         "high_threshold": 0.4, "low_threshold": 0.1, "new_track_threshold": 0.35,
         "fuse_score": False}
     assert _track_thresholds(object(), validate_config({}, "test").tracking) == {}
+
+
+class RecordingKeypoints(TruthKeypoints):
+    """TruthKeypoints that records the boxes of every call."""
+
+    def __init__(self, detector, noise_px: float) -> None:
+        super().__init__(detector, noise_px)
+        self.calls: list[np.ndarray] = []
+
+    def predict(self, image, boxes):
+        self.calls.append(np.asarray(boxes, float).reshape(-1, 4).copy())
+        return super().predict(image, boxes)
+
+
+class LooseDetector(TruthDetector):
+    """True boxes grown by 40 % about their centre (a loose detector)."""
+
+    def detect(self, image):
+        d = super().detect(image)
+        c = (d.xyxy[:, :2] + d.xyxy[:, 2:]) / 2
+        half = (d.xyxy[:, 2:] - d.xyxy[:, :2]) * 0.7
+        return Detections(np.column_stack([c - half, c + half]), d.confidence, d.class_id)
+
+
+def _run_recorded(config: dict, detector: TruthDetector, frames: int = 12):
+    from rsu.sim.scenario import load_scenario
+    from rsu.sim.simulation import Simulation
+
+    sim = Simulation(load_scenario("highway"), seed=0)
+    kp = RecordingKeypoints(detector, 0.5)
+    cfg = validate_config({"zenoh": {"enabled": False}, **fixed_camera(sim.camera), **config},
+                          "test")
+    pipe = EdgePipeline(cfg, image_size=sim.size, detector=detector, keypoints=kp)
+    truths, results = [], []
+    for k, t in enumerate(sim.frame_times(frames / sim.fps, start=20.0)):
+        img, truth = sim.render_at(float(t))
+        detector.truth = truth
+        truths.append(truth)
+        results.append(pipe.process(Frame(img, TS0 + float(t), k, truth)))
+    pipe.close()
+    return kp.calls, truths, results, pipe
+
+
+def test_second_keypoint_pass_recrops_on_the_box_the_keypoints_imply() -> None:
+    calls, truths, _, _ = _run_recorded({"keypoints": {"refine": "all"}}, LooseDetector())
+    assert len(calls) == 2 * len(truths)  # two passes per frame
+    true_boxes = np.array([u.box for u in truths[-1].users
+                           if u.box is not None and u.keypoints is not None])
+    first, second = calls[-2], calls[-1]
+    # the loose first crop overlaps its vehicle's true box by ~0.5; the re-crop closely
+    iou1 = box_iou(first, true_boxes).max(axis=1)
+    iou2 = box_iou(second, true_boxes).max(axis=1)
+    assert np.median(iou1) < 0.6 and np.median(iou2) > 0.8, (iou1, iou2)
+    calls0, truths0, _, _ = _run_recorded({"keypoints": {"refine": "off"}}, LooseDetector())
+    assert len(calls0) == len(truths0)
+    # the default refines only vehicles due to feed the self-calibration: none with a fixed
+    # camera
+    calls_d, truths_d, _, _ = _run_recorded({}, LooseDetector())
+    assert len(calls_d) == len(truths_d)
+
+
+def test_keypoint_budget_bounds_each_call_and_serves_every_vehicle() -> None:
+    calls, _, results, pipe = _run_recorded(
+        {"keypoints": {"max_per_frame": 2, "refine": "off"}}, TruthDetector(), frames=30)
+    assert max(len(c) for c in calls) == 2
+    last = results[-1]
+    side = np.max(last.detections.xyxy[:, 2:] - last.detections.xyxy[:, :2], axis=1)
+    eligible = side >= pipe.config.keypoints.min_box_px  # smaller ones never get keypoints
+    n = int(np.count_nonzero(eligible))
+    assert n > 4  # the budget bites
+    # Oldest first: no vehicle in view waits longer than its turn, ceil(n / 2) frames.
+    dt = 1.0 / 30.0
+    for tid in last.detections.tracker_id[eligible]:
+        info = pipe.tracks[int(tid)]
+        if last.frame.ts - info.first_t > 10 * dt:
+            assert last.frame.ts - info.last_kp_t <= (math.ceil(n / 2) + 0.5) * dt, tid
+    # Vehicles between their keypoint frames coast on the filter: still reported on ground.
+    localised = [sum(s is not None for s in r.states) / max(len(r.states), 1)
+                 for r in results[10:]]
+    assert np.mean(localised) > 0.9, localised

@@ -136,3 +136,43 @@ def test_overlay_on_the_real_clip_writes_a_png(shared_data, tmp_path):
     assert "vehicles on 1 frames" in r.stdout
     img = cv2.imread(str(out))
     assert img is not None and img.shape[0] >= 200 and img.shape[1] >= 200
+
+
+def _tiny_checkpoint(path):
+    """A small random model.pt in the layout ``rsu keypoints train`` writes."""
+    torch = pytest.importorskip("torch")
+    pytest.importorskip("onnx")
+    from keypoints.gnn import GraphConfig, KeypointGraph
+    from keypoints.hourglass import HourglassConfig, KeypointHourglass
+
+    torch.manual_seed(0)
+    hc, gc = HourglassConfig(channels=16, order=2), GraphConfig(hidden=32, layers=2, heads=4)
+    torch.save({"hourglass": KeypointHourglass(hc).state_dict(),
+                "graph": KeypointGraph(gc).state_dict(),
+                "hourglass_config": hc.to_dict(), "graph_config": gc.to_dict(),
+                "summary": {}}, path)
+    return path
+
+
+@pytest.mark.parametrize("flip", [False, True])
+def test_export_writes_a_loadable_model_and_checks_parity(tmp_path, frame_file, flip):
+    ck = _tiny_checkpoint(tmp_path / "model.pt")
+    onnx_path = tmp_path / "k.onnx"
+    out = _rsu("keypoints", "export", str(ck), "--out", str(onnx_path), "--parity", "8",
+               *(["--flip-test"] if flip else []))
+    assert f"flip test {'on' if flip else 'off'}" in out.stdout
+    # parity line: every output within a thousandth (xy in px)
+    line = next(x for x in out.stdout.splitlines() if x.startswith("max |torch"))
+    diffs = [float(tok.rstrip(",")) for tok in line.split(":")[1].split()[1::2]]
+    assert diffs and max(diffs) <= 1e-3
+    image, box = frame_file
+    doc = json.loads(_rsu("keypoints", "predict", "--image", str(image), "--box",
+                          *map(str, box), "--model", str(onnx_path), "--json").stdout)
+    assert len(doc) == 1 and len(doc[0]["keypoints"]) == 12
+
+
+def test_export_of_a_missing_checkpoint_exits_2_naming_it(tmp_path):
+    pytest.importorskip("torch")
+    r = _rsu("keypoints", "export", str(tmp_path / "nope.pt"), "--out", str(tmp_path / "x.onnx"),
+             check=False)
+    assert r.returncode == 2 and "nope.pt" in r.stderr

@@ -1,0 +1,47 @@
+"""End to end: ``rsu demo`` on the built-in simulated intersection.
+
+The whole stack runs as a user starts it — simulator source, detector, keypoint network,
+self-calibration from zero, safety, Zenoh publishing to an in-process back-office server —
+and its summary is checked against the simulator's truth at thresholds looser than the
+issue's 60-s goals (README "Edge pipeline and demo" has the measured figures), so a
+regression anywhere in the chain shows here.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+pytestmark = pytest.mark.slow
+
+
+def _demo(*args: str) -> dict:
+    out = subprocess.run([sys.executable, "-m", "rsu.cli.main", "demo", "--json", *args],
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    return json.loads(out.stdout)
+
+
+def test_demo_with_the_shipped_detector_calibrates_tracks_and_delivers() -> None:
+    s = _demo("--duration", "30", "--detector", "centernet")
+    assert s["detector"] == "centernet"
+    # Delivery: every message the edge sent reached the back office.
+    assert s["objects_sent"] > 100
+    assert s["objects_received"] == s["objects_sent"]
+    assert s["warnings_received"] == s["warnings_sent"]
+    # Perception and self-calibration from zero, loose bounds (60-s figures in README).
+    assert s["detection_recall"] >= 0.6, s
+    assert s["calibrated"], s
+    assert abs(s["f_error_pct"]) < 25 and abs(s["height_error_pct"]) < 15, s
+    assert s["position_rmse_m"] < 10 and s["speed_mae_kmh"] < 10, s
+    assert s["conflicts"]["true_conflicts"] > 0
+
+
+def test_demo_default_runs_the_motion_detector() -> None:
+    s = _demo("--duration", "8")
+    assert s["detector"] == "motion" and s["scenario"] == "intersection"
+    assert s["frames_processed"] > 30
+    assert s["objects_received"] == s["objects_sent"] > 0
