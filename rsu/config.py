@@ -60,6 +60,16 @@ class DetectorConfig(BaseModel):
         None, ge=0, le=1, description="Minimum detection confidence (detector default if unset)."
     )
     motion_gate: bool = Field(False, description="Run the detector only where there is motion.")
+    threads: int | None = Field(
+        None, ge=1, le=64, description="onnxruntime threads of a network detector (None: "
+        "half the cores with `ahead`, so it and the rest of the pipeline each have theirs; "
+        "else one per core)."
+    )
+    ahead: bool = Field(
+        True, description="Preprocess and detect the next frame in a worker thread while "
+        "the current one is tracked, localised and published (one frame of look-ahead: "
+        "the detector's time overlaps the rest of the pipeline's)."
+    )
     roi_polygon: list[tuple[float, float]] | None = Field(
         None, min_length=3, description="Region of interest in image pixels (x, y)."
     )
@@ -69,6 +79,10 @@ class KeypointConfig(BaseModel):
     model_config = _STRICT
     enabled: bool = Field(True, description="Run the keypoint network on vehicle boxes.")
     model: str | None = Field(None, description="ONNX model path (default: the shipped model).")
+    threads: int | None = Field(
+        None, ge=1, le=64, description="onnxruntime threads of the keypoint model (None: "
+        "half the cores with detector.ahead, else 2)."
+    )
     min_box_px: float = Field(
         16.0, ge=4, le=2000, description="Smaller boxes get no keypoints (too few pixels)."
     )

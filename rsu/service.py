@@ -7,12 +7,14 @@ a finite simulation), ``max_frames`` is reached or :meth:`stop` is called.
 
 from __future__ import annotations
 
+import itertools
 import json
 import logging
 import math
+import queue
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -24,7 +26,7 @@ from rsu.config import RsuConfig
 from rsu.errors import ConfigError, SourceError
 from rsu.messages import CalibrationMessage, Message
 from rsu.metrics import MetricsRegistry, MetricsServer
-from rsu.pipeline import EdgePipeline, FrameResult
+from rsu.pipeline import DetectedFrame, EdgePipeline, FrameResult
 from rsu.sources import Frame, SourceEvent, VideoSource, open_source
 from rsu.store import EdgeStore
 from rsu.transports import (
@@ -40,6 +42,73 @@ log = logging.getLogger(__name__)
 
 STATUS_EVERY_S = 5.0
 _CAL_KEY = "calibration"
+
+
+class DetectAhead:
+    """Runs ``detect`` (preprocessing + detection) on the frames of ``frames`` in a worker
+    thread, at most ``depth`` frames ahead of the consumer, which iterates the results in
+    order. onnxruntime releases the GIL while it infers, so the detector's time overlaps
+    the consumer's tracking, localisation and publishing.
+
+    An exception in the worker (a source or detector failure) is raised to the consumer
+    at the position it happened; :meth:`close` stops the worker and returns promptly.
+    """
+
+    _END = object()
+
+    def __init__(self, frames: Iterable[Frame], detect: Callable[[Frame], DetectedFrame],
+                 *, depth: int = 1, stop: threading.Event | None = None) -> None:
+        self._frames = frames
+        self._detect = detect
+        self._q: queue.Queue[Any] = queue.Queue(maxsize=max(1, depth))
+        self._stop = stop or threading.Event()
+        self._closed = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="detect-ahead", daemon=True)
+        self._thread.start()
+
+    def _put(self, item: Any) -> bool:
+        while not (self._closed.is_set() or self._stop.is_set()):
+            try:
+                self._q.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def _run(self) -> None:
+        try:
+            for frame in self._frames:
+                if self._closed.is_set() or self._stop.is_set():
+                    break
+                if not self._put(self._detect(frame)):
+                    break
+        except BaseException as exc:  # handed to the consumer, raised there
+            self._put(exc)
+        finally:
+            self._put(self._END)
+
+    def __iter__(self) -> Iterator[DetectedFrame]:
+        while True:
+            try:
+                item = self._q.get(timeout=0.1)
+            except queue.Empty:
+                if not self._thread.is_alive() and self._q.empty():
+                    return
+                continue
+            if item is self._END:
+                return
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+
+    def close(self) -> None:
+        self._closed.set()
+        while True:  # unblock a worker waiting on a full queue
+            try:
+                self._q.get_nowait()
+            except queue.Empty:
+                break
+        self._thread.join(5.0)
 
 
 def read_key(path: str) -> bytes:
@@ -256,16 +325,42 @@ class EdgeService:
         next_status = 0.0
         next_snapshot = 0.0
         snap_every = self.config.storage.snapshot_every_s
-        for frame in self.source:
+        frames = iter(self.source)
+        if self.pipeline is None:
+            first = next(frames, None)
+            if first is None or self._stop.is_set():
+                return self._end_of_input()
+            self.pipeline = self._make_pipeline(first)
+            cal = self.pipeline.calibration_message(first.ts)
+            if cal is not None:
+                self._publish(cal)
+            frames = itertools.chain([first], frames)
+        pipe = self.pipeline
+        ahead = DetectAhead(frames, pipe.detect_frame, stop=self._stop) \
+            if self.config.detector.ahead else None
+        detected = ahead if ahead is not None else (pipe.detect_frame(f) for f in frames)
+        try:
+            self._loop(detected, max_frames, next_status, next_snapshot, snap_every)
+        finally:
+            if ahead is not None:
+                ahead.close()
+        return self._end_of_input()
+
+    def _end_of_input(self) -> int:
+        if self.frames == 0:
+            raise SourceError(f"{self.source.name}: no frames could be read")
+        self.finish()
+        return self.frames
+
+    def _loop(self, detected: Iterable[DetectedFrame], max_frames: int | None,
+              next_status: float, next_snapshot: float, snap_every: float) -> None:
+        assert self.pipeline is not None
+        for det in detected:
+            frame = det.frame
             if self._stop.is_set():
                 break
-            if self.pipeline is None:
-                self.pipeline = self._make_pipeline(frame)
-                cal = self.pipeline.calibration_message(frame.ts)
-                if cal is not None:
-                    self._publish(cal)
-            t_in = time.perf_counter()
-            result = self.pipeline.process(frame)
+            t_in = det.t_start
+            result = self.pipeline.process_detected(det)
             for msg in result.messages:
                 if msg.type == "objects":
                     self._latest_objects = msg
@@ -293,10 +388,6 @@ class EdgeService:
             self.frames += 1
             if max_frames is not None and self.frames >= max_frames:
                 break
-        if self.frames == 0:
-            raise SourceError(f"{self.source.name}: no frames could be read")
-        self.finish()
-        return self.frames
 
     def finish(self) -> None:
         """End of input: let the self-calibrator catch up and publish the last camera."""

@@ -38,8 +38,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seconds", type=float, default=10.0, help="clip length, s (default 10)")
     p.add_argument("--detector", default="fastestdet", help="detector spec (default fastestdet)")
     p.add_argument("--video", help="use this video file instead of rendering one")
-    p.add_argument("--keypoint-budget", type=int, default=None, metavar="N",
-                   help="keypoints.max_per_frame for the pipeline run (default: the config's)")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override a config value of the pipeline run (YAML value), e.g. "
+                   "--set detector.ahead=false; repeatable")
     p.set_defaults(func=cmd_bench)
 
 
@@ -95,8 +96,24 @@ def _steady_fps(done: list[float]) -> float:
     return (len(done) - 1) / (done[-1] - done[0])
 
 
-def _pipeline(path: Path, spec: str, camera: Any, keypoint_budget: int | None = None
-              ) -> dict[str, Any]:
+def _overrides(items: list[str]) -> dict[str, dict[str, Any]]:
+    """``["detector.ahead=false", ...]`` → ``{"detector": {"ahead": False}}``."""
+    import yaml
+
+    from rsu.errors import InputError
+
+    out: dict[str, dict[str, Any]] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        section, dot, name = key.partition(".")
+        if not sep or not dot or not section or not name:
+            raise InputError(f"--set {item!r}: expected SECTION.KEY=VALUE")
+        out.setdefault(section, {})[name] = yaml.safe_load(value)
+    return out
+
+
+def _pipeline(path: Path, spec: str, camera: Any,
+              overrides: dict[str, dict[str, Any]] | None = None) -> dict[str, Any]:
     from rsu.config import validate_config
     from rsu.service import EdgeService
     from rsu.sources import FileSource
@@ -106,7 +123,7 @@ def _pipeline(path: Path, spec: str, camera: Any, keypoint_budget: int | None = 
     rx.setblocking(False)
     pose = camera.pose()
     with tempfile.TemporaryDirectory(prefix="rsu-bench-") as tmp:
-        cfg = validate_config({
+        doc: dict[str, Any] = {
             "detector": {"spec": spec},
             "calibration": {"mode": "fixed", "fixed": {
                 "f_px": camera.f, "height_m": pose.height, "tilt_deg": math.degrees(pose.tilt),
@@ -114,8 +131,10 @@ def _pipeline(path: Path, spec: str, camera: Any, keypoint_budget: int | None = 
             "zenoh": {"enabled": False},
             "udp": {"targets": [{"host": "127.0.0.1", "port": rx.getsockname()[1]}]},
             "storage": {"path": str(Path(tmp) / "edge.db"), "snapshot_every_s": 0},
-            "keypoints": {"max_per_frame": keypoint_budget},
-        }, "bench")
+        }
+        for section, values in (overrides or {}).items():
+            doc.setdefault(section, {}).update(values)
+        cfg = validate_config(doc, "bench")
         counts = {"objects": 0, "keypoint_vehicles": 0}
         done: list[float] = []
 
@@ -149,7 +168,7 @@ def _pipeline(path: Path, spec: str, camera: Any, keypoint_budget: int | None = 
 
 
 def run_bench(scenario: str, seconds: float, spec: str, video: str | None,
-              keypoint_budget: int | None = None) -> dict[str, Any]:
+              overrides: dict[str, dict[str, Any]] | None = None) -> dict[str, Any]:
     with tempfile.TemporaryDirectory(prefix="rsu-bench-clip-") as tmp:
         if video:
             path = Path(video)
@@ -161,12 +180,12 @@ def run_bench(scenario: str, seconds: float, spec: str, video: str | None,
             path = Path(tmp) / "clip.mp4"
             camera, vehicles = render_clip(scenario, seconds, path)
         base = _decode_detect(path, spec)
-        full = _pipeline(path, spec, camera, keypoint_budget)
+        full = _pipeline(path, spec, camera, overrides)
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     return {
         "scenario": scenario,
         "detector": spec,
-        "keypoint_budget": keypoint_budget,
+        "overrides": overrides or {},
         "image_size": list(camera.image_size or ()),
         "vehicles_in_view_mean": vehicles,
         "decode_detect": base,
@@ -177,12 +196,8 @@ def run_bench(scenario: str, seconds: float, spec: str, video: str | None,
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    if args.keypoint_budget is not None and args.keypoint_budget < 1:
-        from rsu.errors import InputError
-
-        raise InputError(f"--keypoint-budget must be >= 1, got {args.keypoint_budget}")
     res = run_bench(args.scenario, args.seconds, args.detector, args.video,
-                    args.keypoint_budget)
+                    _overrides(args.set))
     rows = [{"stage": k, "ms": v} for k, v in res["pipeline"]["stage_ms"].items()]
     table = "\n".join([
         f"scene {res['scenario']} {res['image_size']}, detector {res['detector']}, "

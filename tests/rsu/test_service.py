@@ -102,3 +102,55 @@ def test_key_file_rules(tmp_path) -> None:
         read_key(str(short))
     with pytest.raises(ConfigError, match="cannot read"):
         read_key(str(tmp_path / "missing"))
+
+
+def _objects(path):
+    return [json.loads(line) for line in (path / "objects.jsonl").read_text().splitlines()]
+
+
+def test_detect_ahead_gives_the_same_results_as_in_line(tmp_path, clip) -> None:
+    runs = {}
+    for ahead in (True, False):
+        out = tmp_path / f"out-{ahead}"
+        cfg = config(tmp_path / str(ahead), detector={"spec": "motion", "ahead": ahead})
+        (tmp_path / str(ahead)).mkdir()
+        with EdgeService(cfg, source=FileSource(clip, start_ts=1.8e9), out=out) as svc:
+            assert svc.run() == 60
+        runs[ahead] = [(m["frame"], [(o["id"], o["box_px"], o.get("x_m")) for o in m["objects"]])
+                       for m in _objects(out)]
+    assert len(runs[True]) == 60
+    assert runs[True] == runs[False]
+    assert any(objs for _, objs in runs[True])  # the boxes were found
+
+
+def test_detect_ahead_keeps_order_and_raises_worker_errors() -> None:
+    from rsu.service import DetectAhead
+
+    seen = []
+
+    def detect(x):
+        if x == 5:
+            raise RuntimeError("detector failed on frame 5")
+        return x * 10
+
+    ahead = DetectAhead(range(10), detect, depth=2)
+    with pytest.raises(RuntimeError, match="frame 5"):
+        for y in ahead:
+            seen.append(y)
+    ahead.close()
+    assert seen == [0, 10, 20, 30, 40]
+
+
+def test_detect_ahead_close_stops_a_worker_blocked_on_a_full_queue() -> None:
+    import itertools
+    import time
+
+    from rsu.service import DetectAhead
+
+    ahead = DetectAhead(itertools.count(), lambda x: x, depth=1)
+    it = iter(ahead)
+    assert [next(it) for _ in range(3)] == [0, 1, 2]
+    t0 = time.monotonic()
+    ahead.close()
+    assert time.monotonic() - t0 < 2.0
+    assert not ahead._thread.is_alive()
