@@ -125,6 +125,11 @@ class FitSettings:
             divided difference of its ground positions); 0 disables.
         yaw_rate_std: rad/s, std of its yaw rate (first difference of yaws); 0 disables.
         max_link_dt: s, observations of a track further apart are not linked.
+        motion_loss: robust loss of the motion rows (an acceleration triplet's x and y
+            together, a yaw-rate row alone): a tracker's identity switch joins two
+            vehicles into one track, and a quadratic term then bends the camera to
+            explain the jump. ``linear`` keeps them quadratic.
+        motion_f_scale: its scale, in units of the stds above.
     """
 
     sigma_px: float = 1.5
@@ -135,6 +140,8 @@ class FitSettings:
     accel_std: float = 1.5
     yaw_rate_std: float = 0.15
     max_link_dt: float = 3.0
+    motion_loss: str = "cauchy"
+    motion_f_scale: float = 3.0
 
     @property
     def n_global(self) -> int:
@@ -259,9 +266,19 @@ class _Problem:
         dyaw = (dyaw + np.pi) % (2 * np.pi) - np.pi
         return acc, dyaw * self.yaw_coef
 
-    def add_motion_blocks(self, poses: FloatArray, V: FloatArray, bl: FloatArray) -> None:
-        """Accumulate the (linear) motion rows into the track blocks, in place."""
+    def motion_robust(self, poses: FloatArray) -> tuple[float, FloatArray, FloatArray]:
+        """Robust cost of the motion rows and their IRLS weights (A,) and (B,)."""
         acc, yaw = self.motion_residuals(poses)
+        c2 = self.s.motion_f_scale**2
+        rho_a, w_a = _robust(np.sum(acc**2, axis=1) / c2, self.s.motion_loss)
+        rho_y, w_y = _robust(yaw**2 / c2, self.s.motion_loss)
+        return 0.5 * c2 * float(rho_a.sum() + rho_y.sum()), w_a, w_y
+
+    def add_motion_blocks(self, poses: FloatArray, V: FloatArray, bl: FloatArray) -> None:
+        """Accumulate the (linear) motion rows, with their IRLS weights, into the track
+        blocks, in place."""
+        acc, yaw = self.motion_residuals(poses)
+        _, w_a, w_y = self.motion_robust(poses)
         track, slot = self.d.track, self.d.slot
         if len(self.acc_idx):
             tr = track[self.acc_idx[:, 0]]
@@ -272,17 +289,17 @@ class _Problem:
                         np.add.at(
                             V,
                             (tr, cols[:, i], cols[:, j]),
-                            self.acc_coef[:, i] * self.acc_coef[:, j],
+                            w_a * self.acc_coef[:, i] * self.acc_coef[:, j],
                         )
-                    np.add.at(bl, (tr, cols[:, i]), self.acc_coef[:, i] * acc[:, comp])
+                    np.add.at(bl, (tr, cols[:, i]), w_a * self.acc_coef[:, i] * acc[:, comp])
         if len(self.yaw_idx):
             tr = track[self.yaw_idx[:, 0]]
             cols = 3 * slot[self.yaw_idx] + 2  # (B, 2)
             coef = np.column_stack([-self.yaw_coef, self.yaw_coef])
             for i in range(2):
                 for j in range(2):
-                    np.add.at(V, (tr, cols[:, i], cols[:, j]), coef[:, i] * coef[:, j])
-                np.add.at(bl, (tr, cols[:, i]), coef[:, i] * yaw)
+                    np.add.at(V, (tr, cols[:, i], cols[:, j]), w_y * coef[:, i] * coef[:, j])
+                np.add.at(bl, (tr, cols[:, i]), w_y * coef[:, i] * yaw)
 
     # residuals ----------------------------------------------------------------------------
     def pixel_residuals(
@@ -300,8 +317,7 @@ class _Problem:
         rho, _ = _robust(r * r / c2, self.s.loss)
         total = 0.5 * c2 * float(rho.sum())
         total += 0.5 * float(np.sum(((scales - 1.0) / self.s.size_prior_std) ** 2))
-        acc, yaw = self.motion_residuals(poses)
-        total += 0.5 * float(np.sum(acc**2) + np.sum(yaw**2))
+        total += self.motion_robust(poses)[0]
         if self.prior is not None:
             dg = glob - self.prior.mean
             total += 0.5 * float(dg @ self.prior.info @ dg)

@@ -43,6 +43,12 @@ detector:
   conf_threshold: null
   # Run the detector only where the motion detector sees motion (saves CPU on quiet roads).
   motion_gate: true
+  # onnxruntime threads of a network detector; null = half the cores with `ahead`, else
+  # one per core.
+  threads: null
+  # Detect the next frame in a worker thread while the current one is tracked, localised
+  # and published (one frame of look-ahead; 2-core bench: 31 -> 43 fps).
+  ahead: true
   # Region of interest, image pixels [x, y] (at least 3 vertices); null = whole frame.
   # Detections whose bottom-centre falls outside are dropped.
   roi_polygon:
@@ -56,8 +62,18 @@ keypoints:
   enabled: true
   # ONNX model path; null = the model shipped in the package (keypoints/models/).
   model: null
+  # onnxruntime threads of the keypoint model; null = half the cores with detector.ahead,
+  # else 2.
+  threads: null
   # Boxes smaller than this (px, shorter side) get no keypoints: too few pixels.
   min_box_px: 16.0
+  # Second keypoint pass on the box the first pass's keypoints imply (fixes loose
+  # detector boxes): calibration = only for vehicles due to feed the self-calibration
+  # (cheap), all = every vehicle (twice the keypoint time), off.
+  refine: calibration
+  # Keypoint budget: at most this many vehicles per frame (longest-waiting first; the
+  # others coast on their ground filter for the frame); null = all, every frame.
+  max_per_frame: 4
 
 calibration:
   # self: calibrate from passing vehicles (no survey needed); fixed: use `fixed` below.
@@ -86,6 +102,20 @@ calibration:
   observe_every_s: 0.5
   # Period of the background refinement, s.
   refine_every_s: 2.0
+  # Keypoint noise the solver assumes, as a fraction of each vehicle's keypoint extent
+  # (floor 1.5 px); 0 = 1.5 px for every vehicle.
+  keypoint_noise_fraction: 0.02
+  # Camera-moved test: the newest vehicles' median keypoint residual above this multiple
+  # of the earlier vehicles'...
+  moved_residual_ratio: 2.5
+  # ...or their median size factor changed by more than this (log; a zoom)...
+  moved_size_change: 0.15
+  # ...for this many new vehicles in a row. A false alarm discards all but the newest
+  # vehicles, so these are loose enough for network keypoints.
+  moved_confirm: 5
+  # IoU an observation's box needs with the box its keypoints imply (0-1): keypoints of a
+  # loosely boxed or hidden vehicle mislead the solver.
+  min_box_agreement: 0.7
 
 geo:
   # Camera latitude, WGS84 degrees; null = no lat/lon in messages (metres only).
