@@ -136,8 +136,9 @@ class CalibrationConfig(BaseModel):
         "all but the newest vehicles)."
     )
     moved_size_change: float = Field(
-        0.15, gt=0, le=1, description="...or their median size factor differs from the "
-        "earlier vehicles' by more than this (log; a zoom shows here)."
+        0.3, gt=0, le=1, description="...or their median size factor differs from the "
+        "earlier vehicles' by more than this (log; a zoom shows here; a run of vehicles "
+        "the keypoint network misclassifies moved it by 0.29 in the demo)."
     )
     moved_confirm: int = Field(
         5, ge=1, le=100, description="...for this many new vehicles in a row."

@@ -108,8 +108,9 @@ calibration:
   # Camera-moved test: the newest vehicles' median keypoint residual above this multiple
   # of the earlier vehicles'...
   moved_residual_ratio: 2.5
-  # ...or their median size factor changed by more than this (log; a zoom)...
-  moved_size_change: 0.15
+  # ...or their median size factor changed by more than this (log; a zoom; a run of
+  # misclassified vehicles reached 0.29 in the demo)...
+  moved_size_change: 0.3
   # ...for this many new vehicles in a row. A false alarm discards all but the newest
   # vehicles, so these are loose enough for network keypoints.
   moved_confirm: 5
