@@ -53,9 +53,9 @@ def run_demo(
     """Run the demo and return its summary (see the module docstring).
 
     ``detector``: a ``KIND[:MODEL]`` spec, default ``motion``. The shipped simulator-trained
-    ``centernet`` finds far more road users (stopped ones too) but its looser boxes bias the
-    self-calibration (f +8 % after 60 s against −1 % with motion boxes, README), so it is
-    not the default yet.
+    ``centernet`` finds far more road users (stopped ones too) and more conflicts, but its
+    looser boxes still leave the self-calibration at f +3 to +7 % after 60 s, against
+    −3 to +1 % with motion boxes (README), so it is not the default yet.
     """
     if detector is None:
         detector = "motion"

@@ -51,14 +51,19 @@ class DetectAhead:
     the consumer's tracking, localisation and publishing.
 
     An exception in the worker (a source or detector failure) is raised to the consumer
-    at the position it happened; :meth:`close` stops the worker and returns promptly.
+    at the position it happened; :meth:`close` stops the worker and returns promptly
+    unless it is inside the source (a camera reconnecting: closing the source ends that).
+    ``limit`` frames at most are taken from the source, so a consumer that wants N frames
+    never leaves the worker waiting on an (N+1)-th, as the in-line loop would not.
     """
 
     _END = object()
 
     def __init__(self, frames: Iterable[Frame], detect: Callable[[Frame], DetectedFrame],
-                 *, depth: int = 1, stop: threading.Event | None = None) -> None:
+                 *, depth: int = 1, stop: threading.Event | None = None,
+                 limit: int | None = None) -> None:
         self._frames = frames
+        self._limit = limit
         self._detect = detect
         self._q: queue.Queue[Any] = queue.Queue(maxsize=max(1, depth))
         self._stop = stop or threading.Event()
@@ -77,10 +82,14 @@ class DetectAhead:
 
     def _run(self) -> None:
         try:
-            for frame in self._frames:
+            if self._limit is not None and self._limit <= 0:
+                return
+            for i, frame in enumerate(self._frames):
                 if self._closed.is_set() or self._stop.is_set():
                     break
                 if not self._put(self._detect(frame)):
+                    break
+                if self._limit is not None and i + 1 >= self._limit:
                     break
         except BaseException as exc:  # handed to the consumer, raised there
             self._put(exc)
@@ -336,7 +345,8 @@ class EdgeService:
                 self._publish(cal)
             frames = itertools.chain([first], frames)
         pipe = self.pipeline
-        ahead = DetectAhead(frames, pipe.detect_frame, stop=self._stop) \
+        limit = None if max_frames is None else max_frames - self.frames
+        ahead = DetectAhead(frames, pipe.detect_frame, stop=self._stop, limit=limit) \
             if self.config.detector.ahead else None
         detected = ahead if ahead is not None else (pipe.detect_frame(f) for f in frames)
         try:

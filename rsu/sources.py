@@ -123,7 +123,8 @@ class FileSource(VideoSource):
     """A video file, read as fast as possible; timestamps from the file's frame rate.
 
     ``start_ts`` is the capture time of the first frame (default: now), so that a recorded
-    clip replays with consistent, evenly spaced timestamps.
+    clip replays with consistent, evenly spaced timestamps. ``realtime`` paces the frames
+    at the file's frame rate, as a live camera delivers them (replays, latency figures).
     """
 
     def __init__(
@@ -133,8 +134,10 @@ class FileSource(VideoSource):
         start_ts: float | None = None,
         on_event: EventCallback | None = None,
         capture_factory: Callable[[str], Capture] = _open_cv_capture,
+        realtime: bool = False,
     ) -> None:
         super().__init__(on_event)
+        self.realtime = realtime
         self.path = Path(path)
         self.name = f"file:{self.path.name}"
         if not self.path.is_file():
@@ -151,8 +154,12 @@ class FileSource(VideoSource):
     def __iter__(self) -> Iterator[Frame]:
         shape: tuple[int, ...] | None = None
         index = 0
+        t0 = time.monotonic()
         try:
             while not self._stop.is_set():
+                if self.realtime and self._stop.wait(
+                        max(0.0, t0 + index / self.fps - time.monotonic())):
+                    return
                 ok, img = self._cap.read()
                 if not ok or img is None:
                     return

@@ -6,7 +6,8 @@ both runs below decode real video: (1) decode + detector alone, (2) the whole pi
 encoding and publishing to a local UDP socket) on the same file. Reported: fps of both,
 their ratio (the issue's goal: pipeline within 1.5× of decode + detector), per-stage
 milliseconds, vehicles in view, the frame→publish latency beyond inference (p99), and the
-process's peak resident memory.
+process's peak resident memory. A third run replays the clip at its frame rate, as a live
+camera delivers it, for the latency a unit on the pole sees.
 
 The pipeline runs with a fixed camera (the simulator's) so that every stage works from
 the first frame, as it does on a calibrated unit.
@@ -113,7 +114,8 @@ def _overrides(items: list[str]) -> dict[str, dict[str, Any]]:
 
 
 def _pipeline(path: Path, spec: str, camera: Any,
-              overrides: dict[str, dict[str, Any]] | None = None) -> dict[str, Any]:
+              overrides: dict[str, dict[str, Any]] | None = None,
+              realtime: bool = False) -> dict[str, Any]:
     from rsu.config import validate_config
     from rsu.service import EdgeService
     from rsu.sources import FileSource
@@ -143,7 +145,8 @@ def _pipeline(path: Path, spec: str, camera: Any,
             counts["keypoint_vehicles"] += 0 if res.keypoints is None else len(res.keypoints)
             done.append(time.perf_counter())
 
-        with EdgeService(cfg, source=FileSource(path), on_result=count) as svc:
+        with EdgeService(cfg, source=FileSource(path, realtime=realtime),
+                         on_result=count) as svc:
             n = svc.run()
             stage = dict(svc.pipeline.stage_ms)
             svc.queue.flush(5.0)
@@ -181,6 +184,10 @@ def run_bench(scenario: str, seconds: float, spec: str, video: str | None,
             camera, vehicles = render_clip(scenario, seconds, path)
         base = _decode_detect(path, spec)
         full = _pipeline(path, spec, camera, overrides)
+        # Paced at the clip's frame rate, as a live camera delivers frames: the latency a
+        # unit on the pole sees (the run above is saturated: each frame also waits for the
+        # previous one).
+        live = _pipeline(path, spec, camera, overrides, realtime=True)
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     return {
         "scenario": scenario,
@@ -190,6 +197,8 @@ def run_bench(scenario: str, seconds: float, spec: str, video: str | None,
         "vehicles_in_view_mean": vehicles,
         "decode_detect": base,
         "pipeline": full,
+        "paced": {k: live[k] for k in ("frames", "fps", "latency_p99_ms",
+                                       "latency_beyond_inference_p99_ms")},
         "ratio_pipeline_to_decode_detect": base["fps"] / full["fps"],
         "peak_rss_mb": rss_mb,
     }
@@ -209,6 +218,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
         f"ratio {res['ratio_pipeline_to_decode_detect']:.2f}",
         f"latency p99 {res['pipeline']['latency_p99_ms']:.1f} ms "
         f"(beyond inference {res['pipeline']['latency_beyond_inference_p99_ms']:.1f} ms); "
+        f"paced at the clip's rate: {res['paced']['latency_p99_ms']:.1f} ms "
+        f"({res['paced']['latency_beyond_inference_p99_ms']:.1f} ms); "
         f"peak RSS {res['peak_rss_mb']:.0f} MB",
         format_table(rows, ["stage", "ms"]),
     ])

@@ -154,3 +154,19 @@ def test_detect_ahead_close_stops_a_worker_blocked_on_a_full_queue() -> None:
     ahead.close()
     assert time.monotonic() - t0 < 2.0
     assert not ahead._thread.is_alive()
+
+
+def test_detect_ahead_takes_no_frame_beyond_its_limit() -> None:
+    from rsu.service import DetectAhead
+
+    pulled = []
+
+    def frames():
+        for i in range(100):
+            pulled.append(i)
+            yield i
+
+    ahead = DetectAhead(frames(), lambda x: x, depth=2, limit=3)
+    assert list(ahead) == [0, 1, 2]
+    ahead.close()
+    assert pulled == [0, 1, 2]  # a 4th frame from a camera could block forever
