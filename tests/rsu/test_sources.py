@@ -92,6 +92,25 @@ def test_file_source_timestamps(tmp_path) -> None:
     np.testing.assert_allclose([f.ts for f in frames], 1000.0 + np.arange(5) / 20.0)
 
 
+def test_realtime_file_source_delivers_at_the_file_rate(tmp_path) -> None:
+    import time
+
+    path = tmp_path / "clip.avi"
+    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 20.0, (32, 24))
+    for i in range(11):
+        w.write(img(value=i * 20))
+    w.release()
+    t0 = time.monotonic()
+    arrivals = [time.monotonic() - t0 for _ in FileSource(path, realtime=True)]
+    assert len(arrivals) == 11
+    # frame k arrives at k / 20 s (to within scheduling jitter), never early
+    late = np.array(arrivals) - np.arange(11) / 20.0
+    assert late.min() >= -1e-3 and np.median(late) < 0.05, late
+    t0 = time.monotonic()
+    assert len(list(FileSource(path))) == 11
+    assert time.monotonic() - t0 < 0.25  # unpaced: as fast as it decodes
+
+
 def test_bad_uris_are_named(tmp_path) -> None:
     with pytest.raises(SourceError, match="not found"):
         open_source(str(tmp_path / "missing.mp4"))
