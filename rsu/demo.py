@@ -54,8 +54,8 @@ def run_demo(
 
     ``detector``: a ``KIND[:MODEL]`` spec, default ``motion``. The shipped simulator-trained
     ``centernet`` finds far more road users (stopped ones too) and more conflicts, but its
-    looser boxes still leave the self-calibration at f +3 to +7 % after 60 s, against
-    −3 to +1 % with motion boxes (README), so it is not the default yet.
+    looser boxes leave the self-calibration at f +1 to +2.5 % after 60 s, against −3 to
+    +1 % with motion boxes (README), so it is not the default yet.
     """
     if detector is None:
         detector = "motion"
