@@ -81,12 +81,18 @@ def test_backoff_capped() -> None:
     assert sleeps == [1.0, 2.0, 4.0, 4.0, 4.0]
 
 
-def test_file_source_timestamps(tmp_path) -> None:
+def _clip(tmp_path, n: int):
+    """A 20 fps MJPG clip of ``n`` 32×24 frames of rising grey."""
     path = tmp_path / "clip.avi"
     w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 20.0, (32, 24))
-    for i in range(5):
-        w.write(img(value=i * 40))
+    for i in range(n):
+        w.write(img(value=i * 20))
     w.release()
+    return path
+
+
+def test_file_source_timestamps(tmp_path) -> None:
+    path = _clip(tmp_path, 5)
     frames = list(FileSource(path, start_ts=1000.0))
     assert len(frames) == 5
     np.testing.assert_allclose([f.ts for f in frames], 1000.0 + np.arange(5) / 20.0)
@@ -95,11 +101,7 @@ def test_file_source_timestamps(tmp_path) -> None:
 def test_realtime_file_source_delivers_at_the_file_rate(tmp_path) -> None:
     import time
 
-    path = tmp_path / "clip.avi"
-    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 20.0, (32, 24))
-    for i in range(11):
-        w.write(img(value=i * 20))
-    w.release()
+    path = _clip(tmp_path, 11)
     t0 = time.monotonic()
     arrivals = [time.monotonic() - t0 for _ in FileSource(path, realtime=True)]
     assert len(arrivals) == 11
