@@ -88,6 +88,8 @@ class SelfCalConfig:
         accel_std: m/s², acceleration std of tracked vehicles (the motion term that ties
             the observations of one track together; 0 disables).
         yaw_rate_std: rad/s, yaw-rate std of tracked vehicles (0 disables).
+        motion_loss: robust loss of those motion terms (cauchy; linear = quadratic), so
+            that a tracker's identity switch does not bend the camera.
         plane_weights: residual weight of wheel, light and roof keypoints (the source
             report found the wheel and light planes the most reliable across models).
         min_visible: observations with fewer visible keypoints are ignored.
@@ -129,6 +131,7 @@ class SelfCalConfig:
     estimate_k1: bool = False
     accel_std: float = 1.5
     yaw_rate_std: float = 0.15
+    motion_loss: str = "cauchy"
     plane_weights: tuple[float, float, float] = (1.0, 1.0, 0.8)
     min_visible: int = 5
     bootstrap_vehicles: int = 5
@@ -162,6 +165,7 @@ class SelfCalConfig:
             estimate_k1=self.estimate_k1,
             accel_std=self.accel_std,
             yaw_rate_std=self.yaw_rate_std,
+            motion_loss=self.motion_loss,
         )
 
 

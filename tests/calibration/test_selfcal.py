@@ -425,3 +425,43 @@ def test_joint_fit_on_noise_free_tracks_is_exact() -> None:
     np.testing.assert_allclose(res.poses, true_poses, atol=1e-5)
     np.testing.assert_allclose(res.scales, 1.0, atol=1e-6)
     assert np.nanmax(res.residual_px) < 1e-4
+
+
+def test_identity_switches_do_not_bend_the_camera_through_the_motion_terms() -> None:
+    """Half of the tracks swap identities half-way (a tracker in a queue): with quadratic
+    motion terms the impossible jumps pull the height 3.5 % off; robust ones hold it."""
+    import dataclasses
+
+    cam = synth_camera(1100.0, 7.0, 16.0, 1.0, (1280, 720))
+    obs = generate_scene(cam, SynthConfig(n_vehicles=60, frames_per_track=6), seed=5).observations
+    ids = sorted({o.track_id for o in obs})
+    mid = {tid: np.median([o.t for o in obs if o.track_id == tid]) for tid in ids}
+    swap = {a: b for a, b in zip(ids[0::2], ids[1::2], strict=False)}
+    swap.update({b: a for a, b in list(swap.items())})
+    switched = [dataclasses.replace(o, track_id=swap.get(o.track_id, o.track_id))
+                if o.t > mid[o.track_id] else o for o in obs]
+    err = {}
+    for loss in ("cauchy", "linear"):
+        cal = SelfCalibrator((1280, 720),
+                             config=SelfCalConfig(max_obs_per_track=6, motion_loss=loss))
+        _feed(cal, switched)
+        est = cal.refine()
+        err[loss] = abs(est.height / 7.0 - 1)
+    assert err["cauchy"] < 0.015 and err["linear"] > 2 * err["cauchy"], err
+
+
+def test_size_proportional_keypoint_noise_weights_near_vehicles_down() -> None:
+    cam = synth_camera(1100.0, 7.0, 16.0, 1.0, (1280, 720))
+    obs = generate_scene(cam, SynthConfig(n_vehicles=3, frames_per_track=1), seed=2).observations
+    plain = SelfCalibrator((1280, 720))
+    scaled = SelfCalibrator((1280, 720), config=SelfCalConfig(sigma_fraction=0.05))
+    sigmas = []
+    for o in obs:
+        assert plain.update(o) and scaled.update(o)
+        a, b = plain._tracks[o.track_id].obs[-1], scaled._tracks[o.track_id].obs[-1]
+        uv = o.uv[o.visible]
+        sigma = max(1.5, 0.05 * float(np.hypot(*(uv.max(axis=0) - uv.min(axis=0)))))
+        assert b.sigma == pytest.approx(sigma) and a.sigma == pytest.approx(1.5)
+        np.testing.assert_allclose(b.weight, a.weight * (1.5 / sigma) ** 2)
+        sigmas.append(sigma)
+    assert max(sigmas) > 2.0  # a vehicle big enough for the fraction to matter
