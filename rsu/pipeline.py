@@ -20,7 +20,7 @@ import queue
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 import numpy as np
@@ -677,12 +677,12 @@ class EdgePipeline:
             return kps, crop
         again = self.keypoints.predict(image, hb[ok])
         rows = np.flatnonzero(ok)
-        merged = {name: np.array(getattr(kps, name), copy=True)
-                  for name in ("xy", "score", "visible", "class_id", "class_score", "box")}
+        merged = {f.name: np.array(getattr(kps, f.name), copy=True)
+                  for f in fields(kps)}
         for name, arr in merged.items():
             arr[rows] = getattr(again, name)
         crop[rows] = hb[rows]
-        return type(kps)(**merged), crop
+        return replace(kps, **merged), crop
 
     def _over_budget(self, big: np.ndarray, tids: np.ndarray, side: np.ndarray, budget: int,
                      t: float) -> np.ndarray:

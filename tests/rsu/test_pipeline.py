@@ -251,3 +251,58 @@ def test_keypoint_budget_bounds_each_call_and_serves_every_vehicle() -> None:
     localised = [sum(s is not None for s in r.states) / max(len(r.states), 1)
                  for r in results[10:]]
     assert np.mean(localised) > 0.9, localised
+
+
+class GenericDetector(TruthDetector):
+    """True boxes, class-agnostic ("vehicle"), as the CenterNet reports them."""
+
+    def detect(self, image):
+        d = super().detect(image)
+        veh = np.isin(d.class_id, [class_id(c) for c in VEHICLE_CLASSES])
+        cid = np.where(veh, class_id("vehicle"), d.class_id)
+        return Detections(d.xyxy, d.confidence, cid)
+
+
+class UnsureKeypoints(TruthKeypoints):
+    """True keypoints with a fixed class score (the network's class confidence)."""
+
+    def __init__(self, detector, class_score: float) -> None:
+        super().__init__(detector, 0.5)
+        self.class_score = class_score
+
+    def predict(self, image, boxes):
+        k = super().predict(image, boxes)
+        return Keypoints(k.xy, k.score, k.visible, k.class_id,
+                         np.full(len(k), self.class_score, np.float32), k.box)
+
+
+def _observations_fed(config: dict, detector, keypoints=None, frames: int = 24) -> int:
+    """Observations the pipeline submits to the self-calibrator over ``frames`` frames."""
+    from rsu.sim.scenario import load_scenario
+    from rsu.sim.simulation import Simulation
+
+    sim = Simulation(load_scenario("highway"), seed=0)
+    kp = keypoints or TruthKeypoints(detector, 0.5)
+    pipe = EdgePipeline(validate_config({"zenoh": {"enabled": False}, **config}, "test"),
+                        image_size=sim.size, detector=detector, keypoints=kp)
+    fed = []
+    pipe.selfcal.submit = fed.append  # count, without running the solver
+    for k, t in enumerate(sim.frame_times(frames / sim.fps, start=20.0)):
+        img, truth = sim.render_at(float(t))
+        detector.truth = truth
+        pipe.process(Frame(img, TS0 + float(t), k, truth))
+    pipe.close()
+    return len(fed)
+
+
+def test_only_well_framed_vehicles_of_settled_class_feed_the_self_calibration() -> None:
+    assert _observations_fed({}, TruthDetector()) >= 5
+    # A loose box's keypoints disagree with it (IoU ~0.5 < 0.7): not fed...
+    assert _observations_fed({"keypoints": {"refine": "off"}}, LooseDetector()) == 0
+    # ...unless the second pass re-crops them on the box their keypoints imply.
+    assert _observations_fed({"keypoints": {"refine": "calibration"}}, LooseDetector()) >= 5
+    # A class-agnostic detection is fed only once the keypoint network's class is settled.
+    det = GenericDetector()
+    assert _observations_fed({}, det, UnsureKeypoints(det, 0.3)) == 0
+    det = GenericDetector()
+    assert _observations_fed({}, det, UnsureKeypoints(det, 0.9)) >= 5
