@@ -165,6 +165,12 @@ safety:
   pet_horizon_s: 3.0
   # A pair's TTC / PET condition must hold this many consecutive frames before it warns.
   confirm_frames: 3
+  # TTC warnings for boxes that overlap now (a collision no warning can prevent or, far
+  # more often, queued neighbours touching through a far vehicle's depth error).
+  warn_on_overlap: false
+  # A pair warns only once its boxes were seen apart on this many frames (two tracks on
+  # one truck split in two boxes never are). 0: no check.
+  min_apart_frames: 1
   # Road users seen for less than this take no part in TTC / PET warnings, s.
   min_track_age_s: 0.5
   # Below this speed a vehicle keeps the heading it last had at speed, m/s.

@@ -169,6 +169,40 @@ def nms(
     return keep[np.argsort(-sc[keep], kind="stable")]
 
 
+def suppress_contained(
+    xyxy: NDArray[np.floating],
+    scores: NDArray[np.floating],
+    contained: float,
+    score_ratio: float = 0.5,
+) -> NDArray[np.bool_]:
+    """(N,) True for the boxes to keep: a box of which at least ``contained`` of the area
+    lies inside a larger kept box scoring at least ``score_ratio`` times as high is dropped.
+
+    Peak-based detectors (CenterNet) put several peaks on a long vehicle: besides the whole
+    truck, a box on its cab or on one half, which IoU suppression keeps (the IoU of a part
+    with the whole is small) and which would become a second track on the same vehicle.
+    Boxes are visited from the largest down, so a part is tested against the wholes that
+    survived.
+    """
+    xy = np.asarray(xyxy, np.float64).reshape(-1, 4)
+    sc = np.asarray(scores, np.float64).reshape(-1)
+    n = len(xy)
+    keep = np.ones(n, bool)
+    if n < 2:
+        return keep
+    area = np.maximum(xy[:, 2] - xy[:, 0], 0) * np.maximum(xy[:, 3] - xy[:, 1], 0)
+    iw = np.minimum(xy[:, None, 2], xy[None, :, 2]) - np.maximum(xy[:, None, 0], xy[None, :, 0])
+    ih = np.minimum(xy[:, None, 3], xy[None, :, 3]) - np.maximum(xy[:, None, 1], xy[None, :, 1])
+    inter = np.clip(iw, 0, None) * np.clip(ih, 0, None)
+    # inside[a, b]: box b lies (mostly) inside the larger box a, which scores high enough
+    inside = (inter >= contained * area[None, :]) & (area[:, None] > area[None, :]) \
+        & (sc[:, None] >= score_ratio * sc[None, :])
+    for a in np.argsort(-area, kind="stable"):
+        if keep[a]:
+            keep[inside[a]] = False
+    return keep
+
+
 def onnx_session(path: str | os.PathLike[str], threads: int | None = None) -> Any:
     """An onnxruntime CPU session for ``path``; :class:`ModelError` if it cannot load.
 

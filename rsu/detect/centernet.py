@@ -25,7 +25,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from rsu.detect.base import check_frame, nms, onnx_session
+from rsu.detect.base import check_frame, nms, onnx_session, suppress_contained
 from rsu.detect.simframes import DET_CLASSES, FRAME_SIZE, STRIDE, FrameSet
 from rsu.detections import CLASS_IDS, Detections, box_iou
 from rsu.errors import ConfigError, ModelError
@@ -38,13 +38,17 @@ _CLASS_IDS = np.array([CLASS_IDS[c] for c in DET_CLASSES], np.int64)
 
 def decode_centernet(peaks: np.ndarray, reg: np.ndarray, image_size: tuple[int, int], *,
                      score_threshold: float = 0.3, nms_threshold: float = 0.6,
-                     max_detections: int = 200) -> Detections:
+                     max_detections: int = 200,
+                     contained_threshold: float | None = 0.7) -> Detections:
     """Boxes from the two network outputs (see the module docstring).
 
     Args:
         peaks: (1, C, h, w) heat map at its local maxima (0 elsewhere).
         reg: (1, 4, h, w) log w, log h (cells), offset x, y (cells).
         image_size: (W, H) of the frame, px.
+        contained_threshold: drop a box lying this much inside a larger one (a peak on a
+            truck's cab besides the one on the truck: :func:`suppress_contained`); None:
+            keep them.
     """
     p = np.asarray(peaks, np.float32)
     r = np.asarray(reg, np.float32)
@@ -74,6 +78,8 @@ def decode_centernet(peaks: np.ndarray, reg: np.ndarray, image_size: tuple[int, 
     ok = (xyxy[:, 2] > xyxy[:, 0]) & (xyxy[:, 3] > xyxy[:, 1])
     xyxy, sc, c = xyxy[ok], sc[ok], c[ok]
     keep = nms(xyxy, sc, None, nms_threshold)
+    if contained_threshold is not None:
+        keep = keep[suppress_contained(xyxy[keep], sc[keep], contained_threshold)]
     return Detections(xyxy[keep].astype(np.float32), sc[keep].clip(0, 1), _CLASS_IDS[c[keep]])
 
 
@@ -84,6 +90,11 @@ class CenterNetDetector:
         model_path: the ONNX file (default :data:`DEFAULT_MODEL`).
         score_threshold: minimum peak height.
         nms_threshold: class-agnostic IoU suppression of double peaks.
+        contained_threshold: drop a box lying this much (area fraction) inside a larger,
+            comparably sure one: the part of a vehicle besides the whole (None: keep).
+            At 0.7 the simulator test set's vehicle precision rises from 0.672 to 0.703
+            (recall 0.767 → 0.763, AP50 0.687 → 0.686) and the pedestrian precision
+            from 0.295 to 0.406 (AP50 0.572 → 0.592), at the default score threshold.
         threads: onnxruntime intra-op threads (None: its default).
     """
 
@@ -95,11 +106,15 @@ class CenterNetDetector:
 
     def __init__(self, model_path: str | os.PathLike[str] | None = None, *,
                  score_threshold: float = DEFAULT_SCORE, nms_threshold: float = 0.6,
+                 contained_threshold: float | None = 0.7,
                  threads: int | None = None) -> None:
         if not 0.0 < score_threshold < 1.0:
             raise ConfigError(f"score_threshold must be in (0, 1), got {score_threshold}")
         if not 0.0 < nms_threshold <= 1.0:
             raise ConfigError(f"nms_threshold must be in (0, 1], got {nms_threshold}")
+        if contained_threshold is not None and not 0.0 < contained_threshold <= 1.0:
+            raise ConfigError(
+                f"contained_threshold must be in (0, 1] or None, got {contained_threshold}")
         path = Path(model_path) if model_path is not None else DEFAULT_MODEL
         if not path.is_file():
             raise ModelError(f"CenterNet detector model {path} not found")
@@ -114,6 +129,7 @@ class CenterNetDetector:
         self._input = inputs[0].name
         self.score_threshold = float(score_threshold)
         self.nms_threshold = float(nms_threshold)
+        self.contained_threshold = contained_threshold
         #: ByteTrack thresholds for this detector's score scale (see rsu.pipeline).
         self.track_thresholds = {
             "high_threshold": max(0.3, self.score_threshold),
@@ -136,7 +152,8 @@ class CenterNetDetector:
         peaks, reg = self.session.run(None, {self._input: self.preprocess(frame)})
         return decode_centernet(peaks, reg, (frame.shape[1], frame.shape[0]),
                                 score_threshold=self.score_threshold,
-                                nms_threshold=self.nms_threshold)
+                                nms_threshold=self.nms_threshold,
+                                contained_threshold=self.contained_threshold)
 
 
 def create(model: str | None, **options: Any) -> CenterNetDetector:

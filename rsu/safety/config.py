@@ -133,6 +133,22 @@ class SafetyConfig(BaseModel):
         "on this many consecutive frames (1: at once). Filters single-frame velocity spikes "
         "of the ground filter.",
     )
+    warn_on_overlap: bool = Field(
+        False,
+        description="Raise TTC warnings (TTC 0) for pairs whose boxes overlap now. Off: a "
+        "warning is for a contact still ahead; an overlap now is a collision no warning can "
+        "prevent or, far more often, queued neighbours whose boxes touch through a far "
+        "vehicle's depth error.",
+    )
+    min_apart_frames: int = Field(
+        1,
+        ge=0,
+        le=30,
+        description="A pair raises TTC / PET warnings only once its boxes have been seen "
+        "apart (not overlapping) on this many frames: two tracks whose boxes have "
+        "overlapped ever since both appeared are one road user detected twice (a long "
+        "truck split in two), not a collision. 0: no check.",
+    )
     min_track_age_s: float = Field(
         0.5,
         ge=0,

@@ -174,6 +174,8 @@ class SafetyEngine:
         self.dedup = Deduplicator()
         self.memory = TrackMemory(c.heading_hold_speed_mps, c.rest_speed_mps)
         self.persistence = Persistence()
+        #: candidate pair → frames on which its boxes were seen apart (capped)
+        self._apart: dict[tuple[int, int], int] = {}
         self.last: PairAssessment | None = None
 
     def reset(self) -> None:
@@ -183,7 +185,22 @@ class SafetyEngine:
         self.rules.reset()
         self.memory.reset()
         self.persistence.reset()
+        self._apart.clear()
         self.last = None
+
+    def _seen_apart(self, pairs: list[tuple[int, int]], apart_now: npt.NDArray[np.bool_]
+                    ) -> IntArray:
+        """(M,) frames on which each candidate pair was seen apart, this one included. A
+        pair that stops being a candidate (far apart, or a user gone) is forgotten: when it
+        comes back it is apart again, and counts from there."""
+        cap = self.config.min_apart_frames
+        seen = {}
+        out = np.empty(len(pairs), np.int64)
+        for k, (key, now) in enumerate(zip(pairs, apart_now.tolist(), strict=True)):
+            n = min(self._apart.get(key, 0) + int(now), cap)
+            seen[key] = out[k] = n
+        self._apart = seen
+        return out
 
     # -- measures --------------------------------------------------------------------------
 
@@ -325,13 +342,24 @@ class SafetyEngine:
         sev_ttc[slow_relative] = ""
         # a contact that only the velocities' noise brings about is no contact
         sev_ttc[~np.isfinite(a.ttc_certain_s)] = ""
+        if not c.warn_on_overlap:
+            # boxes that overlap now: a collision no warning can still prevent or, far more
+            # often, two neighbours whose boxes touch through a localisation error
+            sev_ttc[a.ttc_s <= 0.0] = ""
         sev_pet = grade(a.pet_s, c.pet_warning_s, c.pet_critical_s)
         # velocities of new tracks have not settled: their pairs predict phantom contacts
         settled = (age[a.i] >= c.min_track_age_s) & (age[a.j] >= c.min_track_age_s)
         sev_ttc[~settled] = ""
         sev_pet[~settled] = ""
-        # a condition counts once it has held on confirm_frames consecutive frames
         pair_ids = list(zip(ids[a.i].tolist(), ids[a.j].tolist(), strict=True))
+        # one road user detected twice (a long truck split in two boxes) is a "pair" whose
+        # boxes have overlapped ever since both were seen: it has to be seen apart first
+        if c.min_apart_frames > 0:
+            apart = self._seen_apart(pair_ids, a.ttc_s > 0.0)
+            distinct = apart >= c.min_apart_frames
+            sev_ttc[~distinct] = ""
+            sev_pet[~distinct] = ""
+        # a condition counts once it has held on confirm_frames consecutive frames
         has_ttc, has_pet = np.nonzero(sev_ttc != "")[0], np.nonzero(sev_pet != "")[0]
         keys = [("ttc", pair_ids[k]) for k in has_ttc] + [("pet", pair_ids[k]) for k in has_pet]
         ok = self.persistence.confirmed(keys, c.confirm_frames)

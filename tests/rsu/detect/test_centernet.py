@@ -49,6 +49,28 @@ def test_decode_suppresses_double_peaks_and_clips() -> None:
     assert d.xyxy[:, 2].max() <= W and d.xyxy[:, 3].max() <= H
 
 
+def test_decode_drops_a_part_lying_inside_the_whole() -> None:
+    # a truck (0.6) with peaks on its cab (0.7, wholly inside) and on its rear half (0.4,
+    # 80 % inside): the IoU of a part with the whole (0.25, 0.4) passes the IoU
+    # suppression; the containment rule keeps only the truck. A car beside it overlapping
+    # the truck by a third of its area stays.
+    truck = (0, 0.6, 200, 100, 120, 40)
+    cab = (0, 0.7, 245, 100, 30, 40)
+    rear = (0, 0.4, 160, 100, 50, 40)  # x 135..185: 45 of its 50 px inside 140..260
+    car = (0, 0.5, 275, 110, 60, 30)  # x 245..305: 15 of 60 px inside
+    peaks, reg = _outputs([truck, cab, rear, car])
+    kept = decode_centernet(peaks, reg, (W, H), contained_threshold=None)
+    assert len(kept) == 4
+    d = decode_centernet(peaks, reg, (W, H))  # default: contained_threshold 0.7
+    np.testing.assert_allclose(d.xyxy, [[140, 80, 260, 120], [245, 95, 305, 125]], atol=1e-3)
+    # a part far surer than the whole (0.9 against 0.4) is kept: the whole may be the
+    # stray box then
+    peaks, reg = _outputs([(0, 0.4, 200, 100, 120, 40), (0, 0.9, 245, 100, 30, 40)])
+    assert len(decode_centernet(peaks, reg, (W, H))) == 2
+    with pytest.raises(ConfigError, match="contained_threshold"):
+        CenterNetDetector(contained_threshold=1.5)
+
+
 def test_decode_rejects_wrong_shapes() -> None:
     with pytest.raises(ModelError, match="CenterNet outputs"):
         decode_centernet(np.zeros((1, 3, 8, 8)), np.zeros((1, 4, 8, 8)), (W, H))

@@ -281,7 +281,7 @@ def test_stopped_neighbours_with_spinning_heading_are_quiet() -> None:
     va = (0.2, 0.55)
     vb = (-0.2, -0.55)
     for hold, warned in ((0.0, True), (2.0, False)):
-        e = engine(heading_hold_speed_mps=hold)
+        e = engine(heading_hold_speed_mps=hold, warn_on_overlap=True)
         assert e.step(side_by_side(0.0, 0.0, (5.0, 0.0), (5.0, 0.0), 0.0), 0.0) == []
         out = e.step(side_by_side(h, h - math.pi, va, vb, 5.0), 1.0)
         if warned:
@@ -332,3 +332,52 @@ def test_sideways_noise_is_no_contact() -> None:
     # a rear-end approach keeps its warning, and reports the plain TTC
     (w,) = engine(ttc_velocity_margin_mps=0.3).step(rear_end(20.0), 0.0)
     assert w.ttc_s == pytest.approx((20.0 - 4.5) / 8.0)
+
+
+def test_boxes_overlapping_now_raise_no_ttc_warning_by_default() -> None:
+    # two cars closing at 2 m/s whose boxes already overlap (centres 4 m apart, 4.5 m long):
+    # TTC 0. Not a contact ahead that a warning could prevent: quiet by default
+    u = scene([{"id": 1, "v": (2.0, 0)}, {"id": 2, "xy": (4.0, 0.2)}])
+    e = engine()
+    assert e.step(u, 0.0) == []
+    assert e.last is not None and e.last.ttc_s.tolist() == [0.0]
+    (w,) = engine(warn_on_overlap=True, min_apart_frames=0).step(u, 0.0)
+    assert (w.kind, w.severity, w.ttc_s) == ("ttc", "critical", 0.0)
+    # 1 m further apart the contact is 0.25 s ahead: warned
+    (w,) = engine().step(scene([{"id": 1, "v": (2.0, 0)}, {"id": 2, "xy": (5.0, 0.2)}]), 0.0)
+    assert w.ttc_s == pytest.approx(0.25)
+
+
+def split_truck(dx: float) -> RoadUsers:
+    # two tracks on the halves of one 9 m truck driving east at 8 m/s; the front half's
+    # filter lags by 1 m/s, so on its own the pair looks like a rear-end closing at 1 m/s
+    return scene([{"id": 1, "v": (8.0, 0), "L": 4.5, "W": 2.5},
+                  {"id": 2, "xy": (dx, 0.0), "v": (7.0, 0), "L": 4.5, "W": 2.5}])
+
+
+def test_a_pair_never_seen_apart_is_one_road_user_detected_twice() -> None:
+    dt = 1 / 30
+    # overlapping ever since both appeared: no warning, even where overlaps are warned
+    e = engine(warn_on_overlap=True)
+    for k in range(5):
+        assert e.step(split_truck(4.0), k * dt) == []
+    # without the rule the same frames warn at once (TTC 0)
+    (w,) = engine(warn_on_overlap=True, min_apart_frames=0).step(split_truck(4.0), 0.0)
+    assert w.objects == (1, 2) and w.ttc_s == 0.0
+    # a pair first seen apart (TTC (5 − 4.5) / 1 = 0.5 s) and then overlapping stays a pair
+    e = engine(warn_on_overlap=True)
+    (w,) = e.step(split_truck(5.0), 0.0)
+    assert w.ttc_s == pytest.approx(0.5)
+    (w,) = e.step(split_truck(4.0), 1.1)  # the first warning has expired
+    assert w.ttc_s == 0.0
+    # min_apart_frames=3: seen apart on two frames is not enough
+    e = engine(warn_on_overlap=True, min_apart_frames=3, ttc_critical_s=0.1,
+               ttc_warning_s=0.1)
+    assert e.step(split_truck(5.0), 0.0) == [] and e.step(split_truck(5.0), dt) == []
+    assert e.step(split_truck(4.0), 2 * dt) == []
+    # a pair that leaves the candidates (a user gone) is forgotten: it has to be seen
+    # apart again
+    e = engine(warn_on_overlap=True)
+    assert len(e.step(split_truck(5.0), 0.0)) == 1
+    e.step(split_truck(5.0)[[0]], 0.5)
+    assert e.step(split_truck(4.0), 2.0) == []
