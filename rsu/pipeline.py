@@ -287,13 +287,16 @@ def _touches_border(boxes: np.ndarray, size: tuple[int, int], margin: float = 2.
             | (boxes[:, 3] >= h - margin))
 
 
-def _bearing_deg(geo: GeoReference | None, heading_rad: float, xy: np.ndarray) -> float:
-    """Heading as a compass bearing (clockwise from north) in [0, 360)."""
+def _bearings_deg(geo: GeoReference | None, heading_rad: np.ndarray,
+                  xy: np.ndarray) -> np.ndarray:
+    """(N,) headings (rad) at ground points ``xy`` (N, 2) as compass bearings (clockwise
+    from north) in [0, 360)."""
+    h = np.asarray(heading_rad, np.float64).reshape(-1)
     if geo is not None:
-        b = float(np.asarray(geo.heading_to_bearing(np.array([heading_rad]),
-                                                    xy.reshape(1, 2))).reshape(-1)[0])
+        b = np.asarray(geo.heading_to_bearing(h, np.asarray(xy, np.float64).reshape(-1, 2)),
+                       np.float64).reshape(-1)
     else:  # scene frame: +y along the optical axis, treat it as north
-        b = math.degrees(math.pi / 2 - heading_rad)
+        b = np.degrees(math.pi / 2 - h)
     return b % 360.0
 
 
@@ -752,23 +755,33 @@ class EdgePipeline:
                          calibrated: bool, version: int) -> ObjectsMessage:
         objs = []
         conf = np.asarray(tracked.confidence) if len(tracked) else np.zeros(0)
+        # GPS positions and compass bearings of all localised objects in one call each
+        # (pyproj per object costs a third of a millisecond)
+        located = [i for i, s in enumerate(states) if s is not None]
+        xy_all = np.array([(states[i].x, states[i].y) for i in located]).reshape(-1, 2)
+        head_all = np.array([states[i].heading_rad for i in located])
+        latlon = bearing = None
+        if located:
+            bearing = _bearings_deg(self.geo, np.nan_to_num(head_all), xy_all)
+            if self.geo is not None:
+                latlon = np.asarray(self.geo.to_latlon(xy_all))
+        row_of = {i: k for k, i in enumerate(located)}
         for i in range(len(tids)):
             s = states[i]
             rec: dict[str, Any] = {"id": int(tids[i]), "class": classes[i],
                                    "conf": float(np.clip(conf[i], 0, 1)),
                                    "box_px": [float(v) for v in boxes[i]]}
             if s is not None:
-                xy = np.array([s.x, s.y])
+                k = row_of[i]
                 rec.update({"x_m": float(s.x), "y_m": float(s.y),
                             "speed_mps": float(min(s.speed_mps, 200.0)),
                             "pos_std_m": float(min(max(s.pos_std_m, float(pos_std[i])), 1e4))})
                 if np.isfinite(s.accel_mps2):
                     rec["accel_mps2"] = float(np.clip(s.accel_mps2, -100, 100))
-                if s.speed_mps > 0.5 and np.isfinite(s.heading_rad):
-                    rec["heading_deg"] = _bearing_deg(self.geo, s.heading_rad, xy)
-                if self.geo is not None:
-                    lat, lon = np.asarray(self.geo.to_latlon(xy.reshape(1, 2)))[0]
-                    rec.update({"lat": float(lat), "lon": float(lon)})
+                if s.speed_mps > 0.5 and np.isfinite(s.heading_rad) and bearing is not None:
+                    rec["heading_deg"] = float(bearing[k])
+                if latlon is not None:
+                    rec.update({"lat": float(latlon[k, 0]), "lon": float(latlon[k, 1])})
                 dims = self.tracks[int(tids[i])].dims or _DEFAULT_DIMS.get(classes[i])
                 if dims:
                     rec.update({"length_m": float(dims[0]), "width_m": float(dims[1]),
