@@ -29,6 +29,8 @@ class SimSource(VideoSource):
         start_ts: UTC epoch of the first frame (default: now).
         realtime: follow the wall clock, skipping frames when the consumer is slow.
         start_s: simulated time of the first frame (traffic has filled the road by then).
+        truth_keypoints: give the vehicles' true keypoints in each frame's truth (a third
+            of the rendering time; the demo's scoring does not need them).
     """
 
     def __init__(
@@ -41,6 +43,7 @@ class SimSource(VideoSource):
         on_event: EventCallback | None = None,
         realtime: bool = False,
         start_s: float = 0.0,
+        truth_keypoints: bool = False,
     ) -> None:
         super().__init__(on_event)
         from rsu.sim.scenario import load_scenario
@@ -66,6 +69,7 @@ class SimSource(VideoSource):
             raise SourceError(f"sim:{scenario}: start_s {start_s} is past its end")
         self.start_ts = time.time() if start_ts is None else float(start_ts)
         self.realtime = realtime
+        self.truth_keypoints = bool(truth_keypoints)
         self.skipped = 0
 
     def __iter__(self) -> Iterator[Frame]:
@@ -85,7 +89,7 @@ class SimSource(VideoSource):
                 else:
                     time.sleep(max(0.0, times[i] - times[0] - (time.monotonic() - wall0)))
             t = float(times[i])
-            img, truth = self.sim.render_at(t)
+            img, truth = self.sim.render_at(t, keypoints=self.truth_keypoints)
             self.stats.frames += 1
             yield Frame(img, self.start_ts + t - self.start_s, index, truth)
             index += 1

@@ -355,12 +355,22 @@ class Simulation:
             out.append((inst, tr, k))
         return out
 
-    def render_at(self, t: float) -> tuple[NDArray[np.uint8], FrameTruth]:
-        """Render the frame at time ``t`` (s): image and truth."""
-        img, truth, _ = self.render_layers(t)
+    def render_at(self, t: float, *, keypoints: bool = True
+                  ) -> tuple[NDArray[np.uint8], FrameTruth]:
+        """Render the frame at time ``t`` (s): image and truth.
+
+        Args:
+            keypoints: give the vehicles' true keypoints and their visibility (a third
+                of the rendering time: every keypoint is tested against the depth buffer
+                and the other road users); False leaves them None (a consumer that scores
+                boxes and positions only, such as ``rsu demo``). Night scenes compute them
+                anyway (the lights glow where they are visible).
+        """
+        img, truth, _ = self.render_layers(t, keypoints=keypoints)
         return img, truth
 
-    def render_layers(self, t: float) -> tuple[NDArray[np.uint8], FrameTruth, rd.DepthBuffer]:
+    def render_layers(self, t: float, *, keypoints: bool = True
+                      ) -> tuple[NDArray[np.uint8], FrameTruth, rd.DepthBuffer]:
         """:meth:`render_at` plus the frame's depth buffer (face ids, owners, materials)."""
         cam = self.camera_at(t)
         w, h = self.size
@@ -376,8 +386,16 @@ class Simulation:
         assert depth is not None
         users = []
         glow_pts, glow_cols, glow_r = [], [], []
-        for inst, tr, k in present:
-            u = self._user_truth(cam, inst, tr, k, depth)
+        want_kp = keypoints or self.lighting.night
+        # GPS positions and bearings of all road users in one pyproj call each
+        xy_all = np.array([tr.xy[k] for _, tr, k in present], np.float64).reshape(-1, 2)
+        head_all = np.array([float(tr.heading[k]) for _, tr, k in present])
+        latlon_all = self.geo.to_latlon(xy_all) if len(present) else np.zeros((0, 2))
+        bearing_all = np.atleast_1d(self.geo.heading_to_bearing(head_all)) \
+            if len(present) else np.zeros(0)
+        for n, (inst, tr, k) in enumerate(present):
+            u = self._user_truth(cam, inst, tr, k, depth, want_kp,
+                                 latlon_all[n, :2], float(bearing_all[n]))
             users.append(u)
             if self.lighting.night and u.keypoints is not None and u.visibility is not None:
                 span = np.linalg.norm(u.keypoints[4] - u.keypoints[5])
@@ -393,7 +411,8 @@ class Simulation:
         return img, FrameTruth(frame, t, cam, users, self.start_epoch + t), depth
 
     def _user_truth(self, cam: Camera, inst: rd.Instance, tr: Track, k: int,
-                    depth: rd.DepthBuffer) -> RoadUserTruth:
+                    depth: rd.DepthBuffer, keypoints: bool, latlon: NDArray[np.float64],
+                    bearing: float) -> RoadUserTruth:
         a = tr.agent
         w, h = self.size
         uv_all = cam.project(inst.world_vertices())
@@ -405,12 +424,10 @@ class Simulation:
             if cx2 > cx1 and cy2 > cy1:
                 box = np.array([cx1, cy1, cx2, cy2])
         kps = vis = None
-        if a.kind == "vehicle":
+        if a.kind == "vehicle" and keypoints:
             kps, vis = keypoint_visibility(cam, inst, depth, (w, h))
         xy = tr.xy[k]
         heading = float(tr.heading[k])
-        latlon = self.geo.to_latlon(xy[None, :])[0]
-        bearing = float(self.geo.heading_to_bearing(heading))
         return RoadUserTruth(
             id=a.id, cls=a.cls, box=box, keypoints=kps, visibility=vis, xy=xy.copy(),
             origin_xy=inst.t[:2].copy(), heading=heading, heading_deg=bearing,

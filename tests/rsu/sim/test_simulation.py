@@ -209,3 +209,34 @@ def test_truth_keypoints_land_on_features_with_sway_and_distortion():
                 bad += not np.any(np.isin(win_m, codes) & (win_o == u.id))
     assert n >= 20
     assert bad <= 0.03 * n
+
+
+def test_truth_without_keypoints_is_the_same_frame_and_truth_less_the_keypoints():
+    sc = load_scenario("intersection").model_copy(update={"duration": 12.0})
+    sim = Simulation(sc, 0)
+    img, full = sim.render_at(10.0)
+    img2, bare = sim.render_at(10.0, keypoints=False)
+    np.testing.assert_array_equal(img, img2)
+    vehicles = [u for u in full.users if u.cls != "pedestrian"]
+    assert vehicles and all(u.keypoints is not None for u in vehicles)
+    assert all(u.keypoints is None and u.visibility is None for u in bare.users)
+    want = full.to_dict()
+    got = bare.to_dict()
+    for rec in want["objects"]:
+        rec.pop("keypoints", None)
+        rec.pop("visibility", None)
+    for rec in got["objects"]:
+        rec.pop("keypoints", None)
+        rec.pop("visibility", None)
+    assert got == want
+
+
+def test_sim_source_frames_carry_truth_keypoints_only_when_asked():
+    from rsu.sim_source import SimSource
+
+    for asked in (False, True):
+        src = SimSource("intersection", duration_s=0.1, start_s=10.0, truth_keypoints=asked)
+        frame = next(iter(src))
+        vehicles = [u for u in frame.truth.users if u.cls != "pedestrian"]
+        assert vehicles
+        assert all((u.keypoints is not None) == asked for u in vehicles)
