@@ -49,6 +49,7 @@ def run_demo(
     realtime: bool = True,
     keypoints: Any = None,
     detector: str | None = None,
+    score_after_s: float = 0.0,
 ) -> dict[str, Any]:
     """Run the demo and return its summary (see the module docstring).
 
@@ -56,6 +57,10 @@ def run_demo(
     ``centernet`` finds far more road users (stopped ones too) and more conflicts, but its
     looser boxes leave the self-calibration at f +1 to +2.5 % after 60 s, against −3 to
     +1 % with motion boxes (README), so it is not the default yet.
+
+    ``score_after_s``: positions, speeds, identities and conflicts are scored from this
+    simulated time on (the acceptance figures are "after 60 s of traffic"); the calibration
+    error is the final camera's either way.
     """
     if detector is None:
         detector = "motion"
@@ -93,7 +98,8 @@ def run_demo(
             "calibration": {"refine_every_s": 2.0},
             "detector": {"spec": detector},
         }, "demo")
-        scorer = Scorer(source.sim.camera, conflicts=list(source.sim.conflicts))
+        scorer = Scorer(source.sim.camera, conflicts=list(source.sim.conflicts),
+                        score_from_s=float(score_after_s))
         sent = {"objects": 0, "warnings": 0}
 
         def on_result(result: Any) -> None:
@@ -126,6 +132,7 @@ def run_demo(
         "scenario": scenario,
         "detector": detector,
         "duration_s": duration_s,
+        "score_after_s": float(score_after_s),
         "wall_s": time.monotonic() - t_start,
         "frames_processed": frames,
         "frames_skipped": source.skipped,

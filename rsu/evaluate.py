@@ -11,6 +11,8 @@ then mapped to the truth id it matched most often. Figures:
 * speed MAE of objects whose track is at least ``settle_s`` old, at any range and (second
   figure) within ``max_range_m``;
 * identity switches (CLEAR-MOT: a true user matched to a different track than last time);
+* frames before ``score_from_s`` (scenario time) are left out of all of these (``rsu demo
+  --score-after``: the figures once the self-calibration has had that long);
 * conflicts: a true conflict (minimum TTC < ``ttc_s``, or PET < ``pet_s``) is a target when
   it was observable: in some scored frame within ``window_s`` of its time both road users
   were in the camera's view (a truth box) and — for TTC — their true TTC in that frame was
@@ -83,6 +85,8 @@ class Scorer:
     pet_s: float = 1.5
     margin_s: float = 1.0
     window_s: float = 3.0
+    #: frames before this scenario time (s) are not scored (the calibration settling)
+    score_from_s: float = 0.0
     pos_err: list[float] = field(default_factory=list)
     speed_err: list[float] = field(default_factory=list)
     matches: int = 0
@@ -112,6 +116,8 @@ class Scorer:
         if truth is None:
             return
         t_rel = float(truth.t)
+        if t_rel < self.score_from_s:
+            return
         if self.t0 is None:
             self.t0 = result.frame.ts - t_rel
         users = [u for u in truth.users if u.box is not None]

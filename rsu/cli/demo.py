@@ -17,6 +17,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="simulation seed")
     p.add_argument("--detector", metavar="KIND[:MODEL]", default=None,
                    help="detector (default motion; centernet = the shipped simulator-trained net)")
+    p.add_argument("--score-after", type=float, default=0.0, metavar="S",
+                   help="score positions, speeds and conflicts from simulated second S on "
+                        "(the self-calibration settling before; default 0: all)")
     p.add_argument("--keep", metavar="DIR", help="keep the archive and edge store in DIR")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=run)
@@ -36,8 +39,11 @@ def run(args: argparse.Namespace) -> int:
 
     if not 1.0 <= args.duration <= 3600.0:
         raise CliError(f"--duration must be within 1..3600 s, got {args.duration}")
+    if not 0.0 <= args.score_after < args.duration:
+        raise CliError(f"--score-after must be within 0..duration ({args.duration:g} s), "
+                       f"got {args.score_after}")
     s = run_demo(args.duration, scenario=args.scenario, seed=args.seed, workdir=args.keep,
-                 detector=args.detector)
+                 detector=args.detector, score_after_s=args.score_after)
     if args.json:
         emit_json(s)
         return 0
@@ -66,8 +72,9 @@ def run(args: argparse.Namespace) -> int:
         ("latency p99 (frame -> publish)", _fmt(s["latency_p99_ms"], " ms", 1)),
     ]
     width = max(len(r[0]) for r in rows)
+    scored = (f", scored from {s['score_after_s']:.0f} s" if s["score_after_s"] else "")
     sys.stdout.write(f"rsu demo: {s['scenario']}, {s['duration_s']:.0f} s of simulated traffic, "
-                     f"detector {s['detector']}\n")
+                     f"detector {s['detector']}{scored}\n")
     for name, value in rows:
         sys.stdout.write(f"  {name.ljust(width)}  {value}\n")
     return 0

@@ -148,3 +148,19 @@ def test_identity_switches_and_ranged_speed_are_counted() -> None:
     assert s["id_switches"] == 1 and s["truth_users_tracked"] == 1
     assert abs(s["speed_mae_kmh_within_range"] - 3.6) < 1e-9
     assert abs(s["speed_mae_kmh"] - 3.6 * 5 / 3) < 1e-9
+
+
+def test_frames_before_score_from_are_left_out() -> None:
+    # the same frames as test_found_only_within_window's find: a conflict at t = 5 s warned
+    # about at 4 s. Scored from 4.5 s on the warning is not seen; the conflict, observable
+    # at 5 s, is a target all the same: recall 0
+    warned = [frame(4.0, [1, 2], {11: 1, 12: 2}, [("ttc", (11, 12))]),
+              frame(5.0, [1, 2], {11: 1, 12: 2})]
+    for start, found in ((0.0, 1), (4.5, 0)):
+        s = Scorer(None, conflicts=[conflict(1, 2, 1.55, 5.0)],  # type: ignore[arg-type]
+                   score_from_s=start)
+        for f in warned:
+            s.add(f)
+        r = s.conflict_scores()
+        assert (r["true_conflicts"], r["found"]) == (1, found)
+        assert s.matches == (4 if start == 0.0 else 2)
