@@ -351,7 +351,10 @@ class SafetyEngine:
         settled = (age[a.i] >= c.min_track_age_s) & (age[a.j] >= c.min_track_age_s)
         sev_ttc[~settled] = ""
         sev_pet[~settled] = ""
-        pair_ids = list(zip(ids[a.i].tolist(), ids[a.j].tolist(), strict=True))
+        # the pair's key across frames: by id, not by row (the rows come in the tracker's
+        # order, which changes from frame to frame)
+        pair_ids = [(x, y) if x < y else (y, x)
+                    for x, y in zip(ids[a.i].tolist(), ids[a.j].tolist(), strict=True)]
         # one road user detected twice (a long truck split in two boxes) is a "pair" whose
         # boxes have overlapped ever since both were seen: it has to be seen apart first
         if c.min_apart_frames > 0:

@@ -381,3 +381,16 @@ def test_a_pair_never_seen_apart_is_one_road_user_detected_twice() -> None:
     assert len(e.step(split_truck(5.0), 0.0)) == 1
     e.step(split_truck(5.0)[[0]], 0.5)
     assert e.step(split_truck(4.0), 2.0) == []
+
+
+def test_confirmation_follows_the_pair_not_the_row_order() -> None:
+    # the tracker lists its tracks in a different order from frame to frame: the pair's
+    # confirmation run must not start again when the rows swap
+    dt = 1.0 / 30.0
+    e = engine(confirm_frames=3)
+    fwd = rear_end(20.0)  # rows: follower 1, leader 2
+    rev = fwd[np.array([1, 0])]  # rows: leader 2, follower 1
+    assert e.step(fwd, 0.0) == []
+    assert e.step(rev, dt) == []
+    (w,) = e.step(fwd, 2 * dt)
+    assert (w.kind, sorted(w.objects)) == ("ttc", [1, 2])
