@@ -75,7 +75,9 @@ def test_thirty_vehicles_in_view_real_time_with_a_blocked_publisher(tmp_path) ->
     scenario = tmp_path / "dense.yaml"
     scenario.write_text(DENSE)
     seconds = 8.0
-    sim = SimSource(str(scenario), duration_s=seconds, start_s=25.0, realtime=True)
+    # the truth keypoints feed TruthKeypoints
+    sim = SimSource(str(scenario), duration_s=seconds, start_s=25.0, realtime=True,
+                    truth_keypoints=True)
     det = TruthDetector()
     cfg = validate_config({
         "zenoh": {"enabled": False},
