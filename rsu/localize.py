@@ -44,9 +44,17 @@ from rsu.errors import InputError
 
 FloatArray = NDArray[np.float64]
 
-#: Keypoint scores below this are treated as missing.
+#: Keypoint scores (the network's probability that the keypoint is visible) below this mark
+#: a hidden keypoint.
 MIN_SCORE = 0.3
-#: Fewer usable (and, after the fit, agreeing) keypoints than this → box fallback.
+#: Weight of a hidden keypoint in the fit: the graph network places hidden keypoints from
+#: the visible ones (occluded PCK@0.1 0.92 on held-out crops), and for a vehicle seen from
+#: behind in a queue they are what spans its length and so fixes its depth. With true boxes
+#: on the simulated intersection (30 s, true camera) weighting them 0 / 0.15 / 0.3 / 0.5 gave
+#: position RMSE 0.586 / 0.536 / 0.516 / 0.502 m and speed MAE 1.05 / 0.98 / 0.98 / 1.04
+#: km/h; with CenterNet boxes 0 → 0.3: 1.12 → 1.07 m, 2.39 → 2.21 km/h. 0: hidden = missing.
+HIDDEN_WEIGHT = 0.3
+#: Fewer usable visible (and, after the fit, agreeing) keypoints than this → box fallback.
 MIN_KEYPOINTS = 4
 #: A fit is kept only if at least this fraction of its usable keypoints agree with it.
 MIN_INLIER_FRACTION = 0.5
@@ -409,13 +417,16 @@ def localize(
     position_prior: FloatArray | None = None,
     position_prior_std: FloatArray | None = None,
     templates: dict[str, VehicleTemplate] | None = None,
+    hidden_weight: float = HIDDEN_WEIGHT,
 ) -> Localization:
     """Fit the class templates to N vehicles' keypoints.
 
     Args:
         camera: the current camera (world frame = the ground frame of the results).
         keypoints_px: (N, 12, 2) detected keypoints, full-image distorted pixels.
-        scores: (N, 12) keypoint confidences in [0, 1]; below ``MIN_SCORE`` = missing.
+        scores: (N, 12) keypoint confidences in [0, 1] (probability of being visible);
+            below ``MIN_SCORE`` a keypoint is hidden: it weighs ``hidden_weight`` in the fit
+            (NaN coordinates: missing).
         classes: N class names; unknown classes use the "car" template.
         boxes: (N, 4) detection boxes x1, y1, x2, y2 px (fallback, sanity check of the
             keypoints and the keypoint noise scale).
@@ -425,10 +436,14 @@ def localize(
             track's predicted position; a robust prior of σ ``position_prior_std``.
         position_prior_std: (N,) σ of the position prior, m (required with it, > 0).
         templates: class templates (default: the built-in ones).
+        hidden_weight: weight of a hidden keypoint in [0, 1] (:data:`HIDDEN_WEIGHT`; 0:
+            hidden keypoints are not used). A fit still needs ``MIN_KEYPOINTS`` visible ones.
 
     Returns:
         A :class:`Localization`.
     """
+    if not 0.0 <= hidden_weight <= 1.0:
+        raise InputError(f"localize: hidden_weight must be in [0, 1], got {hidden_weight}")
     templates = templates or TEMPLATES
     kp_px = np.asarray(keypoints_px, dtype=np.float64)
     sc = np.asarray(scores, dtype=np.float64)
@@ -481,8 +496,9 @@ def localize(
         & (kp_px[..., 1] <= bx[:, 3, None] + BOX_MARGIN * bh[:, None])
     )
     finite = np.all(np.isfinite(kp_px), axis=-1)
-    w0 = np.where((sc >= MIN_SCORE) & finite & inside, sc, 0.0)
-    good = np.count_nonzero(w0, axis=1) >= MIN_KEYPOINTS
+    seen = (sc >= MIN_SCORE) & finite & inside
+    good = np.count_nonzero(seen, axis=1) >= MIN_KEYPOINTS
+    w0 = np.where(seen, sc, np.where(finite & inside, hidden_weight, 0.0))
 
     heading = head.copy()
     xy = np.full((n, 2), np.nan)

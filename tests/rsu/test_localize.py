@@ -185,3 +185,33 @@ def test_true_keypoints_imply_the_true_box_in_the_simulator() -> None:
     assert len(kps) >= 10
     iou = box_agreement(np.array(kps), np.array(boxes))
     assert np.median(iou) >= 0.85, np.percentile(iou, [10, 50, 90])
+
+
+def test_hidden_keypoints_placed_by_the_network_sharpen_the_fit(camera) -> None:
+    # 40 cars 50-90 m away seen on their near side only (5 keypoints visible); the graph
+    # network's hidden keypoints (score 0.05) as precise as the visible ones (1.5 px)
+    rng = np.random.default_rng(3)
+    poses = [(x, 50.0 + k, 0.0) for k, x in enumerate(np.linspace(-6, 6, 40))]
+    classes = ["car"] * len(poses)
+    kp, boxes = synth(camera, poses, classes, rng, noise_px=1.5)
+    scores = np.full((len(poses), 12), 0.05)
+    scores[:, [0, 2, 4, 6, 8]] = 1.0
+
+    def rmse(loc) -> float:
+        return float(np.sqrt(np.mean(np.sum((loc.xy - np.array(poses)[:, :2]) ** 2, 1))))
+
+    ignored = localize(camera, kp, scores, classes, boxes, hidden_weight=0.0)
+    used = localize(camera, kp, scores, classes, boxes)  # HIDDEN_WEIGHT 0.3
+    # measured: 0.567 m ignoring them, 0.446 m at weight 0.3
+    assert rmse(used) < 0.85 * rmse(ignored)
+    # weight 0 is the same fit as leaving the hidden keypoints out
+    gone = kp.copy()
+    gone[scores < 0.3] = np.nan
+    np.testing.assert_allclose(
+        localize(camera, gone, scores, classes, boxes).xy, ignored.xy, atol=1e-9)
+    # a fit still needs MIN_KEYPOINTS visible ones: three visible → box fallback
+    few = scores.copy()
+    few[:, [6, 8]] = 0.05
+    assert not np.any(localize(camera, kp, few, classes, boxes).from_keypoints)
+    with pytest.raises(InputError, match="hidden_weight"):
+        localize(camera, kp, scores, classes, boxes, hidden_weight=1.5)
