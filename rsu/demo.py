@@ -55,8 +55,8 @@ def run_demo(
 
     ``detector``: a ``KIND[:MODEL]`` spec, default ``motion``. The shipped simulator-trained
     ``centernet`` finds far more road users (stopped ones too) and more conflicts, but its
-    looser boxes leave the self-calibration at f +1 to +2.5 % after 60 s, against −3 to
-    +1 % with motion boxes (README), so it is not the default yet.
+    looser boxes leave the self-calibration at f +1 to +3.2 % after 60 s (within 1 % after
+    90 s), against −3 to +1 % with motion boxes (README), so it is not the default yet.
 
     ``score_after_s``: positions, speeds, identities and conflicts are scored from this
     simulated time on (the acceptance figures are "after 60 s of traffic"); the calibration
