@@ -263,13 +263,21 @@ class Detections:
         return Detections(xyxy, self.confidence, self.class_id, self.tracker_id)
 
 
-def box_iou(a: ArrayLike, b: ArrayLike) -> NDArray[np.float64]:
-    """Pairwise IoU of boxes ``a`` (N, 4) and ``b`` (M, 4), xyxy px → (N, M) in [0, 1]."""
+def box_intersection(a: ArrayLike, b: ArrayLike) -> NDArray[np.float64]:
+    """Pairwise intersection areas of boxes ``a`` (N, 4) and ``b`` (M, 4), xyxy px →
+    (N, M) px²."""
     a = np.asarray(a, np.float64).reshape(-1, 4)
     b = np.asarray(b, np.float64).reshape(-1, 4)
     tl = np.maximum(a[:, None, :2], b[None, :, :2])
     br = np.minimum(a[:, None, 2:], b[None, :, 2:])
-    inter = np.prod(np.clip(br - tl, 0, None), axis=2)
+    return np.prod(np.clip(br - tl, 0, None), axis=2)
+
+
+def box_iou(a: ArrayLike, b: ArrayLike) -> NDArray[np.float64]:
+    """Pairwise IoU of boxes ``a`` (N, 4) and ``b`` (M, 4), xyxy px → (N, M) in [0, 1]."""
+    a = np.asarray(a, np.float64).reshape(-1, 4)
+    b = np.asarray(b, np.float64).reshape(-1, 4)
+    inter = box_intersection(a, b)
     area_a = np.prod(a[:, 2:] - a[:, :2], axis=1)
     area_b = np.prod(b[:, 2:] - b[:, :2], axis=1)
     union = area_a[:, None] + area_b[None, :] - inter

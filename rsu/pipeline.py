@@ -760,11 +760,9 @@ class EdgePipeline:
         located = [i for i, s in enumerate(states) if s is not None]
         xy_all = np.array([(states[i].x, states[i].y) for i in located]).reshape(-1, 2)
         head_all = np.array([states[i].heading_rad for i in located])
-        latlon = bearing = None
-        if located:
-            bearing = _bearings_deg(self.geo, np.nan_to_num(head_all), xy_all)
-            if self.geo is not None:
-                latlon = np.asarray(self.geo.to_latlon(xy_all))
+        bearing = _bearings_deg(self.geo, np.nan_to_num(head_all), xy_all)
+        latlon = (np.asarray(self.geo.to_latlon(xy_all))
+                  if self.geo is not None and located else None)
         row_of = {i: k for k, i in enumerate(located)}
         for i in range(len(tids)):
             s = states[i]
@@ -778,7 +776,7 @@ class EdgePipeline:
                             "pos_std_m": float(min(max(s.pos_std_m, float(pos_std[i])), 1e4))})
                 if np.isfinite(s.accel_mps2):
                     rec["accel_mps2"] = float(np.clip(s.accel_mps2, -100, 100))
-                if s.speed_mps > 0.5 and np.isfinite(s.heading_rad) and bearing is not None:
+                if s.speed_mps > 0.5 and np.isfinite(s.heading_rad):
                     rec["heading_deg"] = float(bearing[k])
                 if latlon is not None:
                     rec.update({"lat": float(latlon[k, 0]), "lon": float(latlon[k, 1])})

@@ -27,7 +27,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from rsu.detections import Detections
+from rsu.detections import Detections, box_intersection
 from rsu.errors import ConfigError, InputError, ModelError
 
 log = logging.getLogger(__name__)
@@ -191,9 +191,7 @@ def suppress_contained(
     if n < 2:
         return keep
     area = np.maximum(xy[:, 2] - xy[:, 0], 0) * np.maximum(xy[:, 3] - xy[:, 1], 0)
-    iw = np.minimum(xy[:, None, 2], xy[None, :, 2]) - np.maximum(xy[:, None, 0], xy[None, :, 0])
-    ih = np.minimum(xy[:, None, 3], xy[None, :, 3]) - np.maximum(xy[:, None, 1], xy[None, :, 1])
-    inter = np.clip(iw, 0, None) * np.clip(ih, 0, None)
+    inter = box_intersection(xy, xy)
     # inside[a, b]: box b lies (mostly) inside the larger box a, which scores high enough
     inside = (inter >= contained * area[None, :]) & (area[:, None] > area[None, :]) \
         & (sc[:, None] >= score_ratio * sc[None, :])
