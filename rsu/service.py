@@ -7,6 +7,7 @@ a finite simulation), ``max_frames`` is reached or :meth:`stop` is called.
 
 from __future__ import annotations
 
+import functools
 import itertools
 import json
 import logging
@@ -14,6 +15,7 @@ import math
 import queue
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import Any, TextIO
@@ -41,6 +43,8 @@ from rsu.transports import (
 log = logging.getLogger(__name__)
 
 STATUS_EVERY_S = 5.0
+#: frames whose latency the service keeps (for its p99; bounded for a months-long run)
+LATENCY_SAMPLES = 10_000
 _CAL_KEY = "calibration"
 
 
@@ -246,8 +250,12 @@ class EdgeService:
         self._annotate_path = annotate
         self._annotator: Any = None
         self.frames = 0
-        self.latency_ms: list[float] = []
-        self.beyond_inference_ms: list[float] = []
+        # Per frame, the newest LATENCY_SAMPLES: capture → the frame's last message handed to
+        # every publisher, ms, and the same less the frame's inference (detector +
+        # keypoints). Written by the publish worker, read by the metrics thread.
+        self._latency_lock = threading.Lock()
+        self.latency_ms: deque[float] = deque(maxlen=LATENCY_SAMPLES)
+        self.beyond_inference_ms: deque[float] = deque(maxlen=LATENCY_SAMPLES)
         self.metrics = MetricsRegistry()
         self.metrics_server: MetricsServer | None = None
         if c.metrics.port is not None:
@@ -308,8 +316,8 @@ class EdgeService:
 
         m.health = health
 
-    def _publish(self, msg: Message) -> None:
-        self.queue.put(msg)
+    def _publish(self, msg: Message, on_sent: Callable[[float], None] | None = None) -> None:
+        self.queue.put(msg, on_sent)
         # Stored as sent (signed when a key is set) so the back-haul forwards it verbatim.
         self.store.put(msg.type, self.signer.payload(msg), msg.ts)
         if self.out is not None:
@@ -369,18 +377,18 @@ class EdgeService:
             frame = det.frame
             if self._stop.is_set():
                 break
-            t_in = det.t_start
             result = self.pipeline.process_detected(det)
+            infer = result.timings_ms.get("detect", 0.0) + result.timings_ms.get("keypoints", 0.0)
+            last = result.messages[-1] if result.messages else None
             for msg in result.messages:
                 if msg.type == "objects":
                     self._latest_objects = msg
                 elif msg.type == "warnings":
                     self._latest_warnings = msg
-                self._publish(msg)
-            total = (time.perf_counter() - t_in) * 1e3
-            self.latency_ms.append(total)
-            infer = result.timings_ms.get("detect", 0.0) + result.timings_ms.get("keypoints", 0.0)
-            self.beyond_inference_ms.append(total - infer)
+                # The frame's latency ends when its last message (the warnings, else the
+                # objects) has left through every publisher.
+                self._publish(msg, functools.partial(self._record_latency, det.t_start, infer)
+                              if msg is last else None)
             if frame.ts >= next_status:
                 self._publish(self.pipeline.status_message(frame.ts, camera="up"))
                 next_status = frame.ts + STATUS_EVERY_S
@@ -446,5 +454,17 @@ class EdgeService:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
+    def _record_latency(self, t_start: float, infer_ms: float, t_sent: float) -> None:
+        total = (t_sent - t_start) * 1e3
+        with self._latency_lock:
+            self.latency_ms.append(total)
+            self.beyond_inference_ms.append(total - infer_ms)
+
+    def latency_samples(self) -> tuple[np.ndarray, np.ndarray]:
+        """(frame → publish ms, the same beyond inference ms) of the newest frames."""
+        with self._latency_lock:
+            return np.array(self.latency_ms), np.array(self.beyond_inference_ms)
+
     def latency_p99_ms(self) -> float:
-        return float(np.percentile(self.latency_ms, 99)) if self.latency_ms else math.nan
+        lat, _ = self.latency_samples()
+        return float(np.percentile(lat, 99)) if len(lat) else math.nan

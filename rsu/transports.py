@@ -294,14 +294,18 @@ class PublishQueue:
     def __init__(self, publishers: Sequence[Publisher], maxsize: int = 256) -> None:
         self.publishers = list(publishers)
         self.stats = QueueStats()
-        self._q: queue.Queue[tuple[float, Message] | None] = queue.Queue(maxsize=maxsize)
+        self._q: queue.Queue[tuple[float, Message, Callable[[float], None] | None] | None] = (
+            queue.Queue(maxsize=maxsize)
+        )
         self._thread = threading.Thread(target=self._run, name="publish", daemon=True)
         self._thread.start()
 
-    def put(self, message: Message) -> None:
+    def put(self, message: Message, on_sent: Callable[[float], None] | None = None) -> None:
+        """Queue ``message``; ``on_sent(t)`` is called from the worker thread with the
+        ``time.perf_counter()`` at which every publisher had it (not when it is dropped)."""
         while True:
             try:
-                self._q.put_nowait((time.perf_counter(), message))
+                self._q.put_nowait((time.perf_counter(), message, on_sent))
                 break
             except queue.Full:
                 with contextlib.suppress(queue.Empty):
@@ -320,7 +324,7 @@ class PublishQueue:
             if item is None:
                 self._q.task_done()
                 return
-            t_put, msg = item
+            t_put, msg, on_sent = item
             for pub in self.publishers:
                 try:
                     pub.publish(msg)
@@ -332,7 +336,13 @@ class PublishQueue:
                     )
                     log.warning("%s failed to publish: %s", name, exc)
             self.stats.published += 1
-            self.stats.delays_ms.append((time.perf_counter() - t_put) * 1e3)
+            t_done = time.perf_counter()
+            self.stats.delays_ms.append((t_done - t_put) * 1e3)
+            if on_sent is not None:
+                try:
+                    on_sent(t_done)
+                except Exception as exc:  # a bookkeeping callback must not stop publishing
+                    log.warning("publish callback failed: %s", exc)
             self._q.task_done()
 
     def flush(self, timeout: float = 5.0) -> bool:

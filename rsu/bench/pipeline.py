@@ -150,12 +150,10 @@ def _pipeline(path: Path, spec: str, camera: Any,
             n = svc.run()
             stage = dict(svc.pipeline.stage_ms)
             svc.queue.flush(5.0)
-            lat = np.asarray(svc.latency_ms)
-            # Beyond inference: the frame's processing minus detector and keypoint time,
-            # plus the wait in the publish queue until the datagram was sent (p99 of each
-            # added: an upper bound of the p99 of the sum).
-            beyond = np.asarray(svc.beyond_inference_ms)
-            queue_ms = np.asarray(svc.queue.stats.delays_ms)
+            # Per frame: capture → the frame's last message handed to every publisher
+            # (the publish queue's wait and the UDP send included), and the same less the
+            # frame's detector and keypoint inference.
+            lat, beyond = svc.latency_samples()
     rx.close()
     return {
         "frames": n,
@@ -164,9 +162,7 @@ def _pipeline(path: Path, spec: str, camera: Any,
         "keypoint_vehicles_per_frame": counts["keypoint_vehicles"] / max(n, 1),
         "stage_ms": stage,
         "latency_p99_ms": float(np.percentile(lat, 99)),
-        "latency_beyond_inference_p99_ms": float(
-            np.percentile(beyond, 99) + np.percentile(queue_ms, 99)
-        ),
+        "latency_beyond_inference_p99_ms": float(np.percentile(beyond, 99)),
     }
 
 

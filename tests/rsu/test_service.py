@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 import urllib.request
 
 import cv2
@@ -170,3 +171,25 @@ def test_detect_ahead_takes_no_frame_beyond_its_limit() -> None:
     assert list(ahead) == [0, 1, 2]
     ahead.close()
     assert pulled == [0, 1, 2]  # a 4th frame from a camera could block forever
+
+
+def test_latency_counts_until_each_frame_left_through_the_publishers(tmp_path, clip) -> None:
+    class Slow:
+        """A publisher taking 5 ms per message: part of every frame's latency."""
+
+        def publish(self, m):
+            time.sleep(0.005)
+
+        def close(self):
+            pass
+
+    with EdgeService(config(tmp_path, metrics={"port": None}),
+                     source=FileSource(clip, start_ts=1.8e9),
+                     extra_publishers=[Slow()]) as svc:
+        n = svc.run()
+        assert svc.queue.flush(5.0)
+        lat, beyond = svc.latency_samples()
+    assert n == 60 and len(lat) == len(beyond) == 60  # one sample per frame
+    assert np.all(lat >= 5.0)  # ends when the frame's last message was published
+    assert np.all(beyond >= 0.0) and np.all(beyond <= lat)
+    assert svc.latency_p99_ms() == pytest.approx(float(np.percentile(lat, 99)))

@@ -124,6 +124,33 @@ def test_publish_queue_isolates_broken_publisher() -> None:
     assert got == [0, 1, 2] and q.stats.errors == 3
 
 
+def test_publish_queue_reports_when_a_message_left() -> None:
+    sent_at: list[float] = []
+    order: list[str] = []
+
+    class Recorder:
+        def publish(self, m):
+            time.sleep(0.02)
+            order.append(f"published {m.seq}")
+
+        def close(self):
+            pass
+
+    def boom(t: float) -> None:
+        raise RuntimeError("bookkeeping bug")
+
+    q = PublishQueue([Recorder()])
+    t_put = time.perf_counter()
+    q.put(objects_message(1, seq=0), lambda t: (sent_at.append(t), order.append("sent 0")))
+    q.put(objects_message(1, seq=1), boom)  # a failing callback does not stop the queue
+    q.put(objects_message(1, seq=2))
+    assert q.flush(5.0)
+    q.close()
+    assert order == ["published 0", "sent 0", "published 1", "published 2"]
+    assert len(sent_at) == 1 and sent_at[0] - t_put >= 0.02  # after the publisher had it
+    assert q.stats.published == 3 and q.stats.errors == 0
+
+
 def test_nearby_filters_by_distance() -> None:
     objs = objects_message(10)  # 11 m apart in latitude
     warns = WarningsMessage.model_validate(
