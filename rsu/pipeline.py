@@ -331,13 +331,13 @@ class EdgePipeline:
         self._pending_lock = threading.Lock()
         c = config
         if detector is None:
-            from rsu.detect import create_detector
+            from rsu.detect import create_detector, detector_takes_threads
 
             opts: dict[str, Any] = {}
             if c.detector.conf_threshold is not None:
                 opts["conf_threshold"] = c.detector.conf_threshold
             threads = c.detector.threads or (_half_cores() if c.detector.ahead else None)
-            if threads is not None and c.detector.spec.split(":")[0] != "motion":
+            if threads is not None and detector_takes_threads(c.detector.spec):
                 opts["threads"] = threads
             detector = create_detector(c.detector.spec, motion_gate=c.detector.motion_gate,
                                        roi_mask=self._roi_mask(), **opts)

@@ -13,6 +13,7 @@ from rsu.detect.base import (
     RoiFiltered,
     available_detectors,
     create_detector,
+    detector_takes_threads,
     parse_detector_spec,
     register_detector,
 )
@@ -23,6 +24,7 @@ __all__ = [
     "RoiFiltered",
     "available_detectors",
     "create_detector",
+    "detector_takes_threads",
     "parse_detector_spec",
     "register_detector",
 ]

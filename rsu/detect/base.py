@@ -66,11 +66,30 @@ _REGISTRY: dict[str, DetectorFactory | str] = {
 }
 
 
-def register_detector(kind: str, factory: DetectorFactory | str) -> None:
-    """Add (or replace) a detector kind; ``factory(model: str | None, **options)``."""
+#: kinds whose factory takes ``threads`` (onnxruntime intra-op threads of their network)
+_THREADED: set[str] = {"fastestdet", "yolo", "centernet"}
+
+
+def register_detector(kind: str, factory: DetectorFactory | str, *,
+                      threads: bool = False) -> None:
+    """Add (or replace) a detector kind; ``factory(model: str | None, **options)``.
+
+    Args:
+        threads: the factory takes a ``threads`` option (CPU threads of its inference),
+            which the pipeline then sets to its share of the cores.
+    """
     if not kind or ":" in kind:
         raise ConfigError(f"detector kind must be a non-empty name without ':', got {kind!r}")
     _REGISTRY[kind] = factory
+    if threads:
+        _THREADED.add(kind)
+    else:
+        _THREADED.discard(kind)
+
+
+def detector_takes_threads(spec: str) -> bool:
+    """Whether the detector of ``KIND[:MODEL]`` takes a ``threads`` option."""
+    return parse_detector_spec(spec)[0] in _THREADED
 
 
 def available_detectors() -> tuple[str, ...]:

@@ -9,6 +9,7 @@ from rsu.detect import (
     RoiFiltered,
     available_detectors,
     create_detector,
+    detector_takes_threads,
     parse_detector_spec,
     register_detector,
 )
@@ -71,6 +72,27 @@ def test_register_custom_detector(monkeypatch):
     assert create_detector("fixed-test").name == "fixed"
     with pytest.raises(ConfigError):
         register_detector("bad:name", lambda model: None)
+
+
+def test_threads_go_only_to_detectors_that_take_them(monkeypatch):
+    from rsu.config import validate_config
+    from rsu.detect import base
+    from rsu.pipeline import EdgePipeline
+
+    monkeypatch.setattr(base, "_REGISTRY", dict(base._REGISTRY))
+    monkeypatch.setattr(base, "_THREADED", set(base._THREADED))
+    assert [detector_takes_threads(s) for s in ("motion", "fastestdet:x.onnx", "yolo:y.onnx",
+                                                "centernet")] == [False, True, True, True]
+    seen: dict[str, dict] = {}
+    for kind, threaded in (("net-test", True), ("plain-test", False)):
+        register_detector(kind, lambda model, kind=kind, **kw: (
+            seen.__setitem__(kind, kw), FixedBoxes([[0, 0, 1, 1]]))[1], threads=threaded)
+        cfg = validate_config({"detector": {"spec": kind, "ahead": True},
+                               "keypoints": {"enabled": False}, "zenoh": {"enabled": False}},
+                              "test")
+        EdgePipeline(cfg, image_size=(320, 240))
+    assert seen["net-test"].get("threads", 0) >= 1  # its share of the cores
+    assert "threads" not in seen["plain-test"]  # a factory without the option is not given it
 
 
 def test_nms_agnostic_and_per_class():
