@@ -45,6 +45,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="training crop of the 576x320 frames (default 320 320)")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     p.add_argument("--max-minutes", type=float, default=None)
+    p.add_argument("--giou-weight", type=float, default=0.0,
+                   help="weight of the dense GIoU box loss (0: L1 at the centre only)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_train)
 
@@ -95,7 +97,8 @@ def _train(args: argparse.Namespace) -> int:
     from rsu.bench.report import emit
 
     cfg = DetTrainConfig(steps=args.steps, batch=args.batch, lr=args.lr, threads=args.threads,
-                         max_minutes=args.max_minutes, crop=tuple(args.crop))
+                         max_minutes=args.max_minutes, crop=tuple(args.crop),
+                         giou_weight=args.giou_weight)
     val = _load([args.val]) if args.val else None
     summary = train_detector(_load(args.frames), args.out, cfg, val=val)
     emit(summary, _table(summary["val"]) if "val" in summary else "trained", args.json)

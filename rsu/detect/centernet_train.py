@@ -102,9 +102,16 @@ class ExportWrapper(nn.Module):
 
 # --- targets and augmentation -----------------------------------------------------------
 
+#: dense box regression: cells whose Gaussian value is at least this regress their box
+DENSE_MIN_G = 0.3
+
+
 def build_targets(boxes: np.ndarray, cls: np.ndarray, ignore: np.ndarray,
                   out_hw: tuple[int, int], n_classes: int) -> dict[str, np.ndarray]:
-    """Heat map (C, h, w), loss weight (C, h, w), centre cells (K,) and regression (K, 4).
+    """Heat map (C, h, w), loss weight (C, h, w), centre cells (K,) and regression (K, 4);
+    for the dense box loss, the cells around each centre (M,) with their box (M, 4; x1, y1,
+    x2, y2 in cells) and weight (M,; the Gaussian, summing to 1 per road user; a cell
+    shared by two belongs to the smaller).
 
     ``boxes`` in input pixels; ignored users zero the weight inside their box (all classes).
     """
@@ -112,8 +119,14 @@ def build_targets(boxes: np.ndarray, cls: np.ndarray, ignore: np.ndarray,
     hm = np.zeros((n_classes, h, w), np.float32)
     weight = np.ones((n_classes, h, w), np.float32)
     idx, reg = [], []
+    owner = np.full((h, w), -1, np.int64)  # dense regression: the road user of each cell
+    owner_g = np.zeros((h, w), np.float32)
+    dense_boxes: list[np.ndarray] = []
     ys, xs = np.arange(h, dtype=np.float32)[:, None], np.arange(w, dtype=np.float32)[None, :]
-    for b, c, ig in zip(boxes / STRIDE, cls, ignore, strict=True):
+    cells = boxes / STRIDE
+    area = (cells[:, 2] - cells[:, 0]) * (cells[:, 3] - cells[:, 1]) if len(cells) else cells
+    order = np.argsort(-area, kind="stable") if len(cells) else np.zeros(0, np.int64)
+    for b, c, ig in zip(cells[order], cls[order], ignore[order], strict=True):
         bw, bh = b[2] - b[0], b[3] - b[1]
         if bw <= 0.25 or bh <= 0.25:
             continue
@@ -132,10 +145,25 @@ def build_targets(boxes: np.ndarray, cls: np.ndarray, ignore: np.ndarray,
         hm[c, iy, ix] = 1.0
         idx.append(int(c) * h * w + iy * w + ix)
         reg.append([math.log(bw), math.log(bh), cx - ix, cy - iy])
+        # larger users come first, so a smaller one overwrites the cells the two share
+        mine = g >= DENSE_MIN_G
+        mine[iy, ix] = True
+        owner[mine] = len(dense_boxes)
+        owner_g[mine] = g[mine]
+        dense_boxes.append(np.array(b, np.float32))
     # An ignored region never cancels a real target's peak.
     weight = np.maximum(weight, (hm == 1.0).astype(np.float32))
+    dcell = np.flatnonzero(owner.ravel() >= 0)
+    down = owner.ravel()[dcell]
+    dw = owner_g.ravel()[dcell].astype(np.float64)
+    if len(dcell):
+        dw = dw / np.bincount(down, weights=dw)[down]
     return {"hm": hm, "weight": weight, "idx": np.array(idx, np.int64),
-            "reg": np.array(reg, np.float32).reshape(-1, 4)}
+            "reg": np.array(reg, np.float32).reshape(-1, 4),
+            "dense_idx": dcell.astype(np.int64),
+            "dense_box": (np.stack(dense_boxes)[down] if len(dcell)
+                          else np.zeros((0, 4), np.float32)).astype(np.float32),
+            "dense_w": dw.astype(np.float32)}
 
 
 def augment(img: np.ndarray, tg: FrameTargets, rng: np.random.Generator,
@@ -201,11 +229,15 @@ class DetTrainConfig:
     max_minutes: float | None = None
     widths: tuple[int, ...] = (16, 32, 48, 64, 96)
     head: int = 32
+    #: weight of the dense GIoU box loss (0: L1 at the centre cell only, as trained to
+    #: step 6000)
+    giou_weight: float = 0.0
 
 
 def _batch(frames: FrameSet, order: np.ndarray, rng: np.random.Generator,
            cfg: DetTrainConfig, nc: int) -> tuple[torch.Tensor, ...]:
     imgs, hms, wts, idxs, regs = [], [], [], [], []
+    d_idx, d_box, d_w = [], [], []
     out_hw = (cfg.crop[1] // STRIDE, cfg.crop[0] // STRIDE)
     for b, i in enumerate(order):
         im, boxes, cls, ig = augment(frames.image(int(i)), frames.targets[int(i)], rng, cfg.crop)
@@ -215,9 +247,14 @@ def _batch(frames: FrameSet, order: np.ndarray, rng: np.random.Generator,
         wts.append(t["weight"])
         idxs.append(t["idx"] + b * nc * out_hw[0] * out_hw[1])
         regs.append(t["reg"])
+        d_idx.append(t["dense_idx"] + b * out_hw[0] * out_hw[1])
+        d_box.append(t["dense_box"])
+        d_w.append(t["dense_w"])
+    dense = (torch.from_numpy(np.concatenate(d_idx)), torch.from_numpy(np.concatenate(d_box)),
+             torch.from_numpy(np.concatenate(d_w)))
     return (torch.from_numpy(np.stack(imgs)).float(), torch.from_numpy(np.stack(hms)),
             torch.from_numpy(np.stack(wts)), torch.from_numpy(np.concatenate(idxs)),
-            torch.from_numpy(np.concatenate(regs)))
+            torch.from_numpy(np.concatenate(regs)), *dense)
 
 
 def _reg_loss(reg: torch.Tensor, idx: torch.Tensor, target: torch.Tensor, nc: int) -> torch.Tensor:
@@ -230,6 +267,39 @@ def _reg_loss(reg: torch.Tensor, idx: torch.Tensor, target: torch.Tensor, nc: in
     flat = reg.permute(0, 2, 3, 1).reshape(b * h * w, 4)
     pred = flat[bi * h * w + cell]
     return F.l1_loss(pred, target, reduction="mean")
+
+
+def decode_cells(reg: torch.Tensor, cell: torch.Tensor) -> torch.Tensor:
+    """Boxes (M, 4; x1, y1, x2, y2 in cells) that ``reg`` (B, 4, h, w) predicts at the
+    flat cells ``cell`` (M,; b·h·w + y·w + x), as the run-time decoder reads them."""
+    b, _, h, w = reg.shape
+    flat = reg.permute(0, 2, 3, 1).reshape(b * h * w, 4)[cell]
+    x = (cell % w).to(flat.dtype)
+    y = ((cell // w) % h).to(flat.dtype)
+    bw = torch.exp(flat[:, 0].clamp(-4.0, 6.0))
+    bh = torch.exp(flat[:, 1].clamp(-4.0, 6.0))
+    cx, cy = x + flat[:, 2], y + flat[:, 3]
+    return torch.stack([cx - bw / 2, cy - bh / 2, cx + bw / 2, cy + bh / 2], dim=1)
+
+
+def giou_loss(pred: torch.Tensor, target: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """Σ weight·(1 − GIoU) over boxes (M, 4) normalised by Σ weight (0 without boxes)."""
+    if pred.numel() == 0:
+        return pred.sum() * 0.0
+    ix1 = torch.maximum(pred[:, 0], target[:, 0])
+    iy1 = torch.maximum(pred[:, 1], target[:, 1])
+    ix2 = torch.minimum(pred[:, 2], target[:, 2])
+    iy2 = torch.minimum(pred[:, 3], target[:, 3])
+    inter = (ix2 - ix1).clamp(min=0) * (iy2 - iy1).clamp(min=0)
+    ap = (pred[:, 2] - pred[:, 0]) * (pred[:, 3] - pred[:, 1])
+    at = (target[:, 2] - target[:, 0]) * (target[:, 3] - target[:, 1])
+    union = ap + at - inter
+    iou = inter / union.clamp(min=1e-6)
+    ex = (torch.maximum(pred[:, 2], target[:, 2]) - torch.minimum(pred[:, 0], target[:, 0]))
+    ey = (torch.maximum(pred[:, 3], target[:, 3]) - torch.minimum(pred[:, 1], target[:, 1]))
+    hull = (ex * ey).clamp(min=1e-6)
+    giou = iou - (hull - union) / hull
+    return ((1.0 - giou) * weight).sum() / weight.sum().clamp(min=1e-6)
 
 
 def train_detector(frames: FrameSet, out: str | Path, cfg: DetTrainConfig,
@@ -276,21 +346,28 @@ def train_detector(frames: FrameSet, out: str | Path, cfg: DetTrainConfig,
     net.train()
     end = cfg.steps if until_step is None else min(until_step, cfg.steps)
     bar = tqdm(range(start, end), desc="detector", disable=not progress)
-    run = {"hm": 0.0, "reg": 0.0}
+    run = {"hm": 0.0, "reg": 0.0, "giou": 0.0}
     for step in bar:
         order = rng.integers(0, len(frames), cfg.batch)
-        x, hm_t, wt, idx, reg_t = _batch(frames, order, rng, cfg, nc)
+        x, hm_t, wt, idx, reg_t, d_idx, d_box, d_w = _batch(frames, order, rng, cfg, nc)
         hm, reg = net(x)
         l_hm = focal_loss(hm, hm_t, wt)
         l_reg = _reg_loss(reg, idx, reg_t, nc)
         loss = l_hm + l_reg
+        l_giou = torch.zeros(())
+        if cfg.giou_weight > 0:
+            # every cell near a centre regresses the whole box (TTFNet), scored as the
+            # decoder reads it: a peak one cell off still gives the right box
+            l_giou = giou_loss(decode_cells(reg, d_idx), d_box, d_w)
+            loss = loss + cfg.giou_weight * l_giou
         opt.zero_grad()
         loss.backward()
         nn.utils.clip_grad_norm_(net.parameters(), 10.0)
         opt.step()
         sched.step()
         run = {"hm": 0.98 * run["hm"] + 0.02 * float(l_hm.detach()),
-               "reg": 0.98 * run["reg"] + 0.02 * float(l_reg.detach())}
+               "reg": 0.98 * run["reg"] + 0.02 * float(l_reg.detach()),
+               "giou": 0.98 * run.get("giou", 0.0) + 0.02 * float(l_giou.detach())}
         bar.set_postfix(hm=f"{run['hm']:.3f}", reg=f"{run['reg']:.3f}")
         last = step + 1 == end
         over = cfg.max_minutes is not None and (time.perf_counter() - t0) / 60 > cfg.max_minutes

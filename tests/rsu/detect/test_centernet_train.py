@@ -15,8 +15,10 @@ from rsu.detect.centernet_train import (  # noqa: E402
     ExportWrapper,
     augment,
     build_targets,
+    decode_cells,
     export_onnx,
     focal_loss,
+    giou_loss,
 )
 from rsu.detect.simframes import FRAME_SIZE, FrameTargets  # noqa: E402
 
@@ -32,6 +34,36 @@ def test_targets_put_a_peak_and_the_box_size_at_the_centre_cell() -> None:
     # Ignore region: no loss in any class inside the ignored box, loss elsewhere.
     assert t["weight"][:, 25:35, 50:60].max() == 0.0
     assert t["weight"][:, 0, 0].min() == 1.0
+
+
+def test_dense_box_targets_and_giou_loss() -> None:
+    # a large box with a small one inside it, and a third apart (cells: stride 4)
+    boxes = np.array([[40, 40, 120, 80], [60, 50, 80, 70], [300, 100, 340, 200]], np.float32)
+    t = build_targets(boxes, np.array([0, 0, 1]), np.array([False] * 3), (80, 144), 2)
+    cells, dbox, dw = t["dense_idx"], t["dense_box"], t["dense_w"]
+    owners = {tuple(b) for b in dbox.tolist()}
+    assert owners == {tuple(b) for b in (boxes / 4).tolist()}
+    for b in owners:  # each road user's cell weights sum to 1
+        assert dw[np.all(dbox == b, axis=1)].sum() == pytest.approx(1.0, abs=1e-5)
+    # the shared centre cell belongs to the smaller box
+    y, x = 15, 17  # centre of the small box (70, 60) px → cell (17, 15)
+    row = np.flatnonzero(cells == y * 144 + x)
+    assert row.size == 1 and dbox[row[0]].tolist() == (boxes[1] / 4).tolist()
+    # a regression that says each cell's box exactly has no loss; a shifted one has
+    reg = torch.zeros(1, 4, 80, 144)
+    for c, b in zip(cells, dbox, strict=True):
+        cy, cx = divmod(int(c), 144)
+        reg[0, :, cy, cx] = torch.tensor([math.log(b[2] - b[0]), math.log(b[3] - b[1]),
+                                          (b[0] + b[2]) / 2 - cx, (b[1] + b[3]) / 2 - cy])
+    pred = decode_cells(reg, torch.from_numpy(cells))
+    np.testing.assert_allclose(pred.numpy(), dbox, atol=1e-4)
+    target, weight = torch.from_numpy(dbox), torch.from_numpy(dw)
+    assert float(giou_loss(pred, target, weight)) == pytest.approx(0.0, abs=1e-5)
+    # 2 cells off on a 5×5-cell box: IoU 3·5/(2·25 − 15) = 3/7, hull = hull area 7·5
+    # = union, so GIoU = IoU
+    one = torch.tensor([[0.0, 0.0, 5.0, 5.0]])
+    shifted = one + torch.tensor([[2.0, 0.0, 2.0, 0.0]])
+    assert float(giou_loss(shifted, one, torch.ones(1))) == pytest.approx(1 - 3 / 7, abs=1e-6)
 
 
 def test_focal_loss_prefers_the_right_heat_map() -> None:
@@ -105,9 +137,10 @@ def test_training_pauses_resumes_and_restarts_its_schedule(tmp_path) -> None:
     train_detector(frames, tmp_path, cfg, progress=False)
     ck = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
     assert ck["step"] == 3 and ck["sched"]["_step_count"] == 4  # one schedule, not two
-    more = DetTrainConfig(steps=5, batch=2, crop=(64, 64))
+    more = DetTrainConfig(steps=5, batch=2, crop=(576, 320), giou_weight=2.0)  # whole frames
     summary = train_detector(frames, tmp_path, more, progress=False)
     ck = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
     assert ck["step"] == 5 and ck["sched_for"] == 5 and ck["sched"]["total_steps"] == 2
     assert [h["step"] for h in summary["history"]] == [2, 3, 5]
+    assert summary["history"][-1]["loss"]["giou"] > 0  # the dense box loss took part
     assert (tmp_path / "detector.onnx").is_file()
