@@ -5,7 +5,9 @@ and depthwise-separable residual blocks, a feature pyramid merged top-down to st
 and two heads at stride 4: a per-class centre heat map (vehicle, pedestrian) and a
 4-channel regression (log width, log height in output cells, sub-cell centre offset).
 Heat-map targets are elliptical Gaussians sized by the box (TTFNet: σ = 0.54·side/6),
-trained with the penalty-reduced focal loss; regression with L1 at the centre cell.
+trained with the penalty-reduced focal loss; regression with L1 at the centre cell and,
+with ``giou_weight`` > 0 (the shipped model from step 6000 on), a dense GIoU loss on the
+box every cell near a centre predicts (TTFNet).
 Road users too hidden or too small to be asked for (:mod:`rsu.detect.simframes`) are
 *ignored*: their area carries no heat-map loss either way.
 
