@@ -180,6 +180,14 @@ class TrackingConfig(BaseModel):
         None, ge=0, le=1, description="Score a detection needs to start a track (None: the "
         "detector's recommendation, else high_threshold + 0.1).",
     )
+    still_px: float | None = Field(
+        2.0, ge=0, le=50, description="A track whose box bottom-centre (stabilised image "
+        "pixels) stayed within this over still_window_s stands still: its ground filter "
+        "gets a zero-velocity update, so position jitter makes no speed (None: off).",
+    )
+    still_window_s: float = Field(
+        1.0, gt=0, le=10, description="Window of the standing-still test, s.",
+    )
 
 
 class ZenohConfig(BaseModel):

@@ -19,6 +19,7 @@ import math
 import queue
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
@@ -201,6 +202,24 @@ class TrackInfo:
     last_kp_t: float = -math.inf
     #: time of this track's last second (re-cropped) keypoint pass, s
     last_refine_t: float = -math.inf
+    #: (t, u, v) of the box's bottom-centre in stabilised pixels, the last few seconds
+    foot: deque[tuple[float, float, float]] = field(default_factory=lambda: deque(maxlen=512))
+
+    def standing_still(self, t: float, u: float, v: float, window_s: float,
+                       tol_px: float) -> bool:
+        """Record the box's bottom-centre (u, v) at ``t``; True when it has stayed within
+        ``tol_px`` over the last ``window_s`` (a track seen that long, without a gap of
+        more than a quarter of the window)."""
+        foot = self.foot
+        if foot and t - foot[-1][0] > window_s / 4:
+            foot.clear()  # a gap (lost, coasting): the box may have moved meanwhile
+        foot.append((t, u, v))
+        while len(foot) > 1 and foot[1][0] <= t - window_s:
+            foot.popleft()
+        if t - foot[0][0] < window_s - 1e-6:
+            return False
+        uv = np.array([(a, b) for _, a, b in foot])
+        return bool(np.hypot(*(uv.max(axis=0) - uv.min(axis=0))) <= tol_px)
 
     def vote(self, cls: str, score: float) -> None:
         self.class_votes[cls] = self.class_votes.get(cls, 0.0) + score
@@ -589,13 +608,21 @@ class EdgePipeline:
         t0 = lap("localize", t0)
 
         states: list[GroundState | None] = []
+        tcfg = self.config.tracking
         for i in range(n):
             info = self.tracks[int(tids[i])]
+            # Standing still in the image: the ground fixes' jitter (metres at 50 m) must
+            # not become a speed, nor a queue of stopped cars a set of TTC conflicts.
+            still = tcfg.still_px is not None and info.standing_still(
+                frame.ts, float(boxes[i, 0] + boxes[i, 2]) / 2, float(boxes[i, 3]),
+                tcfg.still_window_s, tcfg.still_px)
             if np.all(np.isfinite(ground[i])):
                 try:
                     meas = pos_cov.get(i) if isinstance(info.motion, GroundKalman) else None
                     info.state = info.motion.update(
                         frame.ts, ground[i], float(pos_std[i]) if meas is None else meas)
+                    if still and isinstance(info.motion, GroundKalman):
+                        info.state = info.motion.hold_still()
                 except Exception as exc:  # a filter must never take the frame down
                     log.warning("ground filter of track %d failed: %s", tids[i], exc)
                 info.last_fix_t = frame.ts

@@ -143,6 +143,13 @@ tracking:
   # Score a detection needs to start a track; null = the detector's recommendation
   # (centernet 0.35), else high_threshold + 0.1.
   new_track_threshold: null
+  # A track whose box bottom-centre stayed within still_px (stabilised image pixels) for
+  # still_window_s stands still: its ground filter is told its velocity is zero, so the
+  # jitter of its ground fixes makes no speed (and a queue of stopped cars no conflicts).
+  # null = off. 2 px suits 1280x720; scale it with the image.
+  still_px: 2.0
+  # Length of that test's window, s.
+  still_window_s: 1.0
 
 safety:
   # How far ahead road users are extrapolated, s (at least the longest TTC threshold).

@@ -222,6 +222,28 @@ class GroundKalman:
         self.n_updates += 1
         return self.state()
 
+    def hold_still(self, speed_std: float = 0.05, accel_std: float = 0.05) -> GroundState:
+        """Fuse a zero-velocity (and, CA, zero-acceleration) pseudo-measurement at the
+        current time: the road user is known to stand still (its image box has not moved),
+        which its jittery ground fixes cannot tell (a zero-velocity update, as inertial
+        navigation does at rest). ``speed_std`` m/s and ``accel_std`` m/s² per component."""
+        if self.x is None or self.P is None:
+            raise InputError("GroundKalman.hold_still before the first update")
+        if not (speed_std > 0 and accel_std > 0):
+            raise InputError(f"hold_still: σ must be > 0, got {speed_std}, {accel_std}")
+        m = self.n - 2
+        h = np.zeros((m, self.n))
+        h[:, 2:] = np.eye(m)
+        r = np.diag([speed_std**2] * 2 + [accel_std**2] * (m - 2))
+        x, p = self.x, self.P
+        s = h @ p @ h.T + r
+        k = np.linalg.solve(s, h @ p).T  # P Hᵀ S⁻¹ (S symmetric)
+        x = x - k @ (h @ x)
+        ikh = self._eye - k @ h
+        self.P = ikh @ p @ ikh.T + k @ r @ k.T
+        self.x = x
+        return self.state()
+
     def state(self) -> GroundState:
         """Current estimate with derived speed, heading and acceleration."""
         if self.x is None or self.P is None or self.t is None:

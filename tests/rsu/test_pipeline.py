@@ -306,3 +306,61 @@ def test_only_well_framed_vehicles_of_settled_class_feed_the_self_calibration() 
     assert _observations_fed({}, det, UnsureKeypoints(det, 0.3)) == 0
     det = GenericDetector()
     assert _observations_fed({}, det, UnsureKeypoints(det, 0.9)) >= 5
+
+
+class JitterDetector:
+    """A parked car whose box jitters by up to ``jitter`` px each frame, and a car driving
+    steadily across (4 px/frame)."""
+
+    name = "jitter"
+
+    def __init__(self, jitter: float) -> None:
+        self.rng = np.random.default_rng(0)
+        self.jitter = jitter
+        self.k = 0
+
+    def detect(self, image):
+        j = self.rng.uniform(-self.jitter, self.jitter, 4)
+        parked = np.array([300.0, 200.0, 330.0, 220.0]) + j  # ~70 m away: 0.75 m/px
+        x = 100.0 + 4.0 * self.k
+        self.k += 1
+        driving = np.array([x, 260.0, x + 50.0, 300.0])  # ~37 m away
+        return Detections(np.stack([parked, driving]), np.full(2, 0.9),
+                          np.full(2, class_id("car")))
+
+
+@pytest.mark.parametrize("still_px", [None, 4.0])
+def test_a_box_that_stands_still_makes_no_speed(still_px) -> None:
+    from calibration.camera import Camera
+
+    cam = Camera.from_pose(800.0, 8.0, math.radians(8), cx=320, cy=240, image_size=(640, 480))
+    cfg = validate_config({
+        **fixed_camera(cam), "zenoh": {"enabled": False}, "keypoints": {"enabled": False},
+        "tracking": {"still_px": still_px}}, "test")
+    pipe = EdgePipeline(cfg, image_size=(640, 480), detector=JitterDetector(1.5))
+    img = np.zeros((480, 640, 3), np.uint8)
+    speeds: dict[int, list[float]] = {}
+    for k in range(100):
+        res = pipe.process(Frame(img, TS0 + k / 25.0, k))
+        if k >= 50:  # the still window (1 s) is full and the filters have settled
+            for o in res.objects.objects:
+                speeds.setdefault(int(o.id), []).append(o.speed_mps)
+    (parked, driving) = sorted(speeds.values(), key=np.mean)
+    if still_px is None:
+        assert np.mean(parked) > 0.2  # measured 0.43 m/s (1.5 km/h) made up by the jitter
+    else:
+        assert np.mean(parked) < 0.02
+    assert np.mean(driving) > 3.0  # a moving box is never held (measured 4.9 m/s)
+
+
+def test_standing_still_needs_a_full_window_without_gaps() -> None:
+    from rsu.pipeline import TrackInfo
+
+    info = TrackInfo(motion=None, first_t=0.0, last_t=0.0)
+    got = [info.standing_still(k / 25, 100.0 + 0.5 * (k % 2), 200.0, 1.0, 2.0)
+           for k in range(30)]
+    assert got[:25] == [False] * 25 and all(got[25:])  # still once seen for 1 s
+    assert not info.standing_still(1.6, 100.0, 200.0, 1.0, 2.0)  # after a 0.4-s gap: anew
+    for k in range(1, 26):
+        moving = info.standing_still(1.6 + k / 25, 100.0 + 0.2 * k, 200.0, 1.0, 2.0)
+    assert not moving  # 5 px in the last second

@@ -163,3 +163,44 @@ def test_innovation_gate_damps_an_outlier_and_follows_a_real_jump():
     assert math.hypot(s.x - 5.0, s.y) < 0.3, s
     with pytest.raises(ConfigError, match="gate"):
         GroundKalman(gate=0.0)
+
+
+@pytest.mark.parametrize("model", ["cv", "ca"])
+def test_hold_still_removes_the_speed_that_position_jitter_makes(model) -> None:
+    """A parked car fixed with 0.8 m of jitter (a far vehicle's template fits): position
+    updates alone leave a spurious speed; with the zero-velocity update the speed is near
+    0 and the position is averaged rather than chased."""
+    rng = np.random.default_rng(1)
+    t = np.arange(250) / FPS
+    fixes = np.array([30.0, 45.0]) + rng.normal(0, 0.8, (len(t), 2))
+    free, held = GroundKalman(model), GroundKalman(model)
+    sp_free, sp_held, pos_held = [], [], []
+    for k, (tk, z) in enumerate(zip(t, fixes, strict=True)):
+        a = free.update(tk, z, 0.8)
+        held.update(tk, z, 0.8)
+        b = held.hold_still()
+        if k >= 50:
+            sp_free.append(a.speed_mps)
+            sp_held.append(b.speed_mps)
+            pos_held.append(math.hypot(b.x - 30.0, b.y - 45.0))
+    assert np.mean(sp_free) > 0.4  # measured ≈ 0.6-1 m/s of made-up speed
+    assert np.mean(sp_held) < 0.05
+    assert np.sqrt(np.mean(np.square(pos_held))) < 0.3  # averaged: well under the 0.8 m
+    if model == "ca":
+        assert abs(b.accel_mps2) < 0.05
+    with pytest.raises(InputError, match="before the first update"):
+        GroundKalman(model).hold_still()
+
+
+def test_hold_still_lets_a_starting_vehicle_go() -> None:
+    """After holding still, fixes of a vehicle pulling away (2 m/s² from rest) bring its
+    speed up within a second of the last zero-velocity update."""
+    kf = GroundKalman("ca")
+    for k in range(50):
+        kf.update(k / FPS, (0.0, 0.0), 0.3)
+        kf.hold_still()
+    t0 = 50 / FPS
+    for k in range(50):
+        tk = t0 + k / FPS
+        s = kf.update(tk, (0.5 * 2.0 * (tk - t0) ** 2, 0.0), 0.3)
+    assert s.speed_mps == pytest.approx(2.0 * (49 / FPS), abs=0.6)
