@@ -218,8 +218,9 @@ class TrackInfo:
             foot.popleft()
         if t - foot[0][0] < window_s - 1e-6:
             return False
-        uv = np.array([(a, b) for _, a, b in foot])
-        return bool(np.hypot(*(uv.max(axis=0) - uv.min(axis=0))) <= tol_px)
+        us = [a for _, a, _ in foot]
+        vs = [b for _, _, b in foot]
+        return math.hypot(max(us) - min(us), max(vs) - min(vs)) <= tol_px
 
     def vote(self, cls: str, score: float) -> None:
         self.class_votes[cls] = self.class_votes.get(cls, 0.0) + score
