@@ -55,7 +55,7 @@ def run_demo(
 
     ``detector``: a ``KIND[:MODEL]`` spec, default ``motion``. The shipped simulator-trained
     ``centernet`` finds far more road users (stopped ones too) and more conflicts, but its
-    looser boxes leave the self-calibration at f +1 to +3.2 % after 60 s (within 1 % after
+    looser boxes leave the self-calibration at f +1 to +4.4 % after 60 s (within 1 % after
     90 s), against −3 to +1 % with motion boxes (README), so it is not the default yet.
 
     ``score_after_s``: positions, speeds, identities and conflicts are scored from this
