@@ -202,8 +202,9 @@ class TrackInfo:
     last_kp_t: float = -math.inf
     #: time of this track's last second (re-cropped) keypoint pass, s
     last_refine_t: float = -math.inf
-    #: (t, u, v) of the box's bottom-centre in stabilised pixels, the last few seconds
-    foot: deque[tuple[float, float, float]] = field(default_factory=lambda: deque(maxlen=512))
+    #: (t, u, v) of the box's bottom-centre in stabilised pixels over the still window
+    #: (bounded by time in :meth:`standing_still`, whatever the frame rate)
+    foot: deque[tuple[float, float, float]] = field(default_factory=deque)
 
     def standing_still(self, t: float, u: float, v: float, window_s: float,
                        tol_px: float) -> bool:

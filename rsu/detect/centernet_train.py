@@ -126,8 +126,7 @@ def build_targets(boxes: np.ndarray, cls: np.ndarray, ignore: np.ndarray,
     dense_boxes: list[np.ndarray] = []
     ys, xs = np.arange(h, dtype=np.float32)[:, None], np.arange(w, dtype=np.float32)[None, :]
     cells = boxes / STRIDE
-    area = (cells[:, 2] - cells[:, 0]) * (cells[:, 3] - cells[:, 1]) if len(cells) else cells
-    order = np.argsort(-area, kind="stable") if len(cells) else np.zeros(0, np.int64)
+    order = np.argsort(-(cells[:, 2] - cells[:, 0]) * (cells[:, 3] - cells[:, 1]), kind="stable")
     for b, c, ig in zip(cells[order], cls[order], ignore[order], strict=True):
         bw, bh = b[2] - b[0], b[3] - b[1]
         if bw <= 0.25 or bh <= 0.25:
@@ -369,7 +368,7 @@ def train_detector(frames: FrameSet, out: str | Path, cfg: DetTrainConfig,
         sched.step()
         run = {"hm": 0.98 * run["hm"] + 0.02 * float(l_hm.detach()),
                "reg": 0.98 * run["reg"] + 0.02 * float(l_reg.detach()),
-               "giou": 0.98 * run.get("giou", 0.0) + 0.02 * float(l_giou.detach())}
+               "giou": 0.98 * run["giou"] + 0.02 * float(l_giou.detach())}
         bar.set_postfix(hm=f"{run['hm']:.3f}", reg=f"{run['reg']:.3f}")
         last = step + 1 == end
         over = cfg.max_minutes is not None and (time.perf_counter() - t0) / 60 > cfg.max_minutes
