@@ -180,6 +180,11 @@ class TrackingConfig(BaseModel):
         None, ge=0, le=1, description="Score a detection needs to start a track (None: the "
         "detector's recommendation, else high_threshold + 0.1).",
     )
+    new_track_max_iou: float | None = Field(
+        0.3, gt=0, le=1, description="A detection overlapping a box a confirmed track "
+        "claimed in the same frame by this IoU or more starts no track: a detector's second "
+        "peak on a vehicle already tracked would become a duplicate (None: off).",
+    )
     still_px: float | None = Field(
         2.0, ge=0, le=50, description="A track whose box bottom-centre (stabilised image "
         "pixels) stayed within this over still_window_s stands still: its ground filter "

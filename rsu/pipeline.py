@@ -372,7 +372,8 @@ class EdgePipeline:
         self.enhancer = ContrastEnhancer(c.preprocess.clahe,
                                          dark_threshold=c.preprocess.dark_luminance)
         self.stabilizer = Stabilizer() if c.preprocess.stabilize else None
-        self.tracker = ByteTracker(**_track_thresholds(detector, c.tracking))
+        self.tracker = ByteTracker(**_track_thresholds(detector, c.tracking),
+                                   new_track_max_iou=c.tracking.new_track_max_iou)
         self.tracks: dict[int, TrackInfo] = {}
         self.templates = (
             load_templates(c.calibration.template) if c.calibration.template else TEMPLATES

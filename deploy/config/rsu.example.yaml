@@ -143,6 +143,10 @@ tracking:
   # Score a detection needs to start a track; null = the detector's recommendation
   # (centernet 0.35), else high_threshold + 0.1.
   new_track_threshold: null
+  # A detection overlapping a box a confirmed track claimed in the same frame by this IoU
+  # or more starts no track (a detector's second peak on a vehicle already tracked would
+  # become a duplicate); null = off.
+  new_track_max_iou: 0.3
   # A track whose box bottom-centre stayed within still_px (stabilised image pixels) for
   # still_window_s stands still: its ground filter is told its velocity is zero, so the
   # jitter of its ground fixes makes no speed (and a queue of stopped cars no conflicts).

@@ -17,7 +17,11 @@ Algorithm per frame:
    ByteTrack's contribution.
 4. Tentative tracks (seen once) are matched to the remaining high detections; unmatched
    ones are dropped. Remaining high detections above ``new_track_threshold`` start
-   tentative tracks; a track is confirmed on its second consecutive hit.
+   tentative tracks — unless one overlaps a box a confirmed track claimed this frame by
+   ``new_track_max_iou`` or more: a second peak on a vehicle already tracked (a centre-heat
+   detector's ghost between two overlapping cars, or on a long truck) would otherwise
+   become a duplicate track that steals the vehicle's detection every other frame. A
+   track is confirmed on its second consecutive hit.
 5. Unmatched confirmed tracks become *lost* and keep predicting for ``max_lost_frames``
    frames, so a vehicle reappearing after an occlusion gets its old id back.
 
@@ -159,6 +163,8 @@ class ByteTracker:
         max_lost_frames: frames a lost track keeps predicting before it is removed
             (ByteTrack's track buffer; ~1 s at 30 fps).
         fuse_score: multiply IoU by detection confidence in stage one (ByteTrack default).
+        new_track_max_iou: an unmatched detection overlapping a box claimed by a confirmed
+            track this frame by this IoU or more starts no track (None: no such rule).
     """
 
     def __init__(
@@ -171,6 +177,7 @@ class ByteTracker:
         low_match_iou: float = 0.5,
         max_lost_frames: int = 30,
         fuse_score: bool = True,
+        new_track_max_iou: float | None = None,
     ) -> None:
         if not 0.0 <= low_threshold <= high_threshold <= 1.0:
             raise ConfigError(
@@ -182,6 +189,9 @@ class ByteTracker:
                 raise ConfigError(f"{name} must be in (0, 1], got {v}")
         if max_lost_frames < 0:
             raise ConfigError(f"max_lost_frames must be >= 0, got {max_lost_frames}")
+        if new_track_max_iou is not None and not 0.0 < new_track_max_iou <= 1.0:
+            raise ConfigError(f"new_track_max_iou must be in (0, 1] or None, got "
+                              f"{new_track_max_iou}")
         self.high_threshold = float(high_threshold)
         self.low_threshold = float(low_threshold)
         self.new_track_threshold = float(
@@ -191,6 +201,7 @@ class ByteTracker:
         self.low_match_iou = float(low_match_iou)
         self.max_lost_frames = int(max_lost_frames)
         self.fuse_score = bool(fuse_score)
+        self.new_track_max_iou = new_track_max_iou
         self.kf = BoxKalman()
         self.frame_id = 0
         self._next_id = 1
@@ -301,11 +312,13 @@ class ByteTracker:
         for i in un_tent:
             tentative[i].state = TrackState.REMOVED
 
-        # new tentative tracks
-        for di in un_left:
-            d = left[di]
-            if conf[d] < self.new_track_threshold:
-                continue
+        # new tentative tracks, not on a vehicle a confirmed track already holds
+        births = [left[di] for di in un_left if conf[left[di]] >= self.new_track_threshold]
+        if births and self.new_track_max_iou is not None and (assigned > 0).any():
+            overlap = box_iou(boxes[births], boxes[assigned > 0]).max(axis=1)
+            births = [d for d, o in zip(births, overlap, strict=True)
+                      if o < self.new_track_max_iou]
+        for d in births:
             mean, cov = self.kf.initiate(_xyxy_to_cxcywh(boxes[d]))
             t = Track(
                 0,

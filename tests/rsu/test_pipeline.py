@@ -329,6 +329,43 @@ class JitterDetector:
                           np.full(2, class_id("car")))
 
 
+class GhostDetector:
+    """A car driving across (4 px/frame) and, from the 5th frame on, a weaker second box on
+    it shifted by a third of its width (IoU 0.5): a centre-heat-map detector's second peak."""
+
+    name = "ghost"
+
+    def __init__(self) -> None:
+        self.k = 0
+
+    def detect(self, image):
+        x = 100.0 + 4.0 * self.k
+        self.k += 1
+        boxes = [[x, 260.0, x + 60.0, 300.0]]
+        if self.k > 5:
+            boxes.append([x + 20.0, 258.0, x + 80.0, 298.0])
+        return Detections(np.array(boxes), [0.9, 0.7][:len(boxes)],
+                          np.full(len(boxes), class_id("car")))
+
+
+@pytest.mark.parametrize("max_iou", [None, 0.3])
+def test_a_second_box_on_a_tracked_car_is_no_second_road_user(max_iou) -> None:
+    from calibration.camera import Camera
+
+    cam = Camera.from_pose(800.0, 8.0, math.radians(8), cx=320, cy=240, image_size=(640, 480))
+    cfg = validate_config({
+        **fixed_camera(cam), "zenoh": {"enabled": False}, "keypoints": {"enabled": False},
+        "tracking": {"new_track_max_iou": max_iou}}, "test")
+    assert validate_config({}, "test").tracking.new_track_max_iou == 0.3  # the default
+    pipe = EdgePipeline(cfg, image_size=(640, 480), detector=GhostDetector())
+    img = np.zeros((480, 640, 3), np.uint8)
+    ids = set()
+    for k in range(40):
+        ids.update(int(o.id) for o in pipe.process(Frame(img, TS0 + k / 25.0, k)).objects.objects)
+    assert len(ids) == (2 if max_iou is None else 1)
+    pipe.close()
+
+
 @pytest.mark.parametrize("still_px", [None, 4.0])
 def test_a_box_that_stands_still_makes_no_speed(still_px) -> None:
     from calibration.camera import Camera

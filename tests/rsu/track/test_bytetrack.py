@@ -146,7 +146,35 @@ def test_tentative_track_needs_a_second_hit():
     assert tracker.update(box).tracker_id.tolist() == [1]
 
 
+def _with_neighbour(shift_px: float, tracker: ByteTracker, frames: int = 20) -> list[int]:
+    """A 40x30 px vehicle moving 3 px/frame, tracked from frame 0; from frame 5 on a second
+    confident box ``shift_px`` to its right in every frame. The ids reported per frame."""
+    counts = []
+    for f in range(frames):
+        x = 100 + 3 * f
+        boxes, conf = [[x, 100, x + 40, 130]], [0.9]
+        if f >= 5:
+            boxes.append([x + shift_px, 100, x + shift_px + 40, 130])
+            conf.append(0.8)
+        out = tracker.update(Detections(np.array(boxes, np.float32), conf, [0] * len(conf)))
+        counts.append(len(set(out.tracker_id.tolist())))
+    return counts
+
+
+def test_second_peak_on_a_tracked_vehicle_starts_no_track():
+    """A ghost box 12 px off a tracked 40 px vehicle (IoU 0.54 with it, what a centre
+    heat-map detector puts between two overlapping cars) became a duplicate track; with
+    the birth rule it never starts one, while a neighbour 28 px off (IoU 0.18, a distinct
+    vehicle in a queue) still gets its own track."""
+    assert max(_with_neighbour(12, ByteTracker())) == 2
+    assert max(_with_neighbour(12, ByteTracker(new_track_max_iou=0.3))) == 1
+    counts = _with_neighbour(28, ByteTracker(new_track_max_iou=0.3))
+    assert counts[:6] == [1] * 6 and counts[7:] == [2] * (len(counts) - 7)
+
+
 def test_config_errors():
+    with pytest.raises(ConfigError, match="new_track_max_iou"):
+        ByteTracker(new_track_max_iou=0.0)
     with pytest.raises(ConfigError, match="low_threshold"):
         ByteTracker(low_threshold=0.6, high_threshold=0.5)
     with pytest.raises(ConfigError, match="match_iou"):
