@@ -87,10 +87,17 @@ class KeypointConfig(BaseModel):
         16.0, ge=4, le=2000, description="Smaller boxes get no keypoints (too few pixels)."
     )
     refine: Literal["off", "calibration", "all"] = Field(
-        "calibration", description="Second keypoint pass re-cropped on the box the first "
+        "calibration", description="Keypoint passes re-cropped on the box the previous "
         "pass's keypoints imply (a loose detector box misframes the vehicle): for the "
         "vehicles due to feed the self-calibration (cheap: 2 per track per s), for all "
-        "(twice the keypoint time), or off."
+        "(1 + refine_passes times the keypoint time), or off."
+    )
+    refine_passes: int = Field(
+        2, ge=1, le=4, description="Re-cropped passes for the vehicles refine selects, each "
+        "on the box the previous pass's keypoints imply. One pass leaves part of a loose "
+        "detector box's misframing in the keypoints, and the self-calibration biased: "
+        "on CenterNet boxes f +2.6 / +6.0 % after 60 s of two traffic seeds with one "
+        "pass, +1.2 / +2.8 % with two."
     )
     max_per_frame: int | None = Field(
         4, ge=1, le=256, description="Keypoint budget: at most this many vehicles per frame "

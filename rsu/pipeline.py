@@ -695,27 +695,32 @@ class EdgePipeline:
     def _keypoints(self, image: np.ndarray, boxes: np.ndarray,
                    refine: np.ndarray) -> tuple[Any, np.ndarray]:
         """Keypoints of the vehicles in ``boxes`` (M, 4); those flagged in ``refine`` (M,)
-        get a second pass re-cropped on the box their first keypoints imply. Returns
-        (keypoints, the boxes of the last crops). A vehicle whose implied box drifted off
-        its detection (IoU < 0.3: onto a neighbour, typically) keeps its first pass."""
+        get ``keypoints.refine_passes`` more passes, each re-cropped on the box the last
+        pass's keypoints imply. Returns (keypoints, the boxes of the last crops). A vehicle
+        whose implied box drifted off its detection (IoU < 0.3: onto a neighbour,
+        typically) keeps its last pass before the drift."""
         kps = self.keypoints.predict(image, boxes)
-        crop = np.asarray(boxes, np.float64).copy()
-        if not np.any(refine):
-            return kps, crop
-        hb = implied_box(np.asarray(kps.xy, np.float64))
-        ok = refine & np.all(np.isfinite(hb), axis=1)
-        ok[ok] = (hb[ok, 2] - hb[ok, 0] >= 2) & (hb[ok, 3] - hb[ok, 1] >= 2)
-        ok[ok] = np.diag(box_iou(hb[ok], crop[ok])) >= 0.3
-        if not np.any(ok):
-            return kps, crop
-        again = self.keypoints.predict(image, hb[ok])
-        rows = np.flatnonzero(ok)
-        merged = {f.name: np.array(getattr(kps, f.name), copy=True)
-                  for f in fields(kps)}
-        for name, arr in merged.items():
-            arr[rows] = getattr(again, name)
-        crop[rows] = hb[rows]
-        return replace(kps, **merged), crop
+        det = np.asarray(boxes, np.float64)
+        crop = det.copy()
+        ok = np.asarray(refine, bool).copy()
+        for _ in range(self.config.keypoints.refine_passes):
+            if not np.any(ok):
+                break
+            hb = implied_box(np.asarray(kps.xy, np.float64))
+            ok &= np.all(np.isfinite(hb), axis=1)
+            ok[ok] = (hb[ok, 2] - hb[ok, 0] >= 2) & (hb[ok, 3] - hb[ok, 1] >= 2)
+            ok[ok] = np.diag(box_iou(hb[ok], det[ok])) >= 0.3
+            if not np.any(ok):
+                break
+            again = self.keypoints.predict(image, hb[ok])
+            rows = np.flatnonzero(ok)
+            merged = {f.name: np.array(getattr(kps, f.name), copy=True)
+                      for f in fields(kps)}
+            for name, arr in merged.items():
+                arr[rows] = getattr(again, name)
+            crop[rows] = hb[rows]
+            kps = replace(kps, **merged)
+        return kps, crop
 
     def _over_budget(self, big: np.ndarray, tids: np.ndarray, side: np.ndarray, budget: int,
                      t: float) -> np.ndarray:

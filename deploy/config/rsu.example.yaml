@@ -67,10 +67,13 @@ keypoints:
   threads: null
   # Boxes smaller than this (px, shorter side) get no keypoints: too few pixels.
   min_box_px: 16.0
-  # Second keypoint pass on the box the first pass's keypoints imply (fixes loose
+  # Re-cropped keypoint passes on the box the previous pass's keypoints imply (fixes loose
   # detector boxes): calibration = only for vehicles due to feed the self-calibration
-  # (cheap), all = every vehicle (twice the keypoint time), off.
+  # (cheap), all = every vehicle (1 + refine_passes times the keypoint time), off.
   refine: calibration
+  # How many re-cropped passes (1-4): the second one halved the self-calibration's
+  # focal-length bias on learned-detector boxes.
+  refine_passes: 2
   # Keypoint budget: at most this many vehicles per frame (longest-waiting first; the
   # others coast on their ground filter for the frame); null = all, every frame.
   max_per_frame: 4

@@ -214,15 +214,17 @@ def _run_recorded(config: dict, detector: TruthDetector, frames: int = 12):
     return kp.calls, truths, results, pipe
 
 
-def test_second_keypoint_pass_recrops_on_the_box_the_keypoints_imply() -> None:
-    calls, truths, _, _ = _run_recorded({"keypoints": {"refine": "all"}}, LooseDetector())
-    assert len(calls) == 2 * len(truths)  # two passes per frame
+@pytest.mark.parametrize("passes", [1, 2])
+def test_keypoint_passes_recrop_on_the_box_the_keypoints_imply(passes) -> None:
+    calls, truths, _, _ = _run_recorded(
+        {"keypoints": {"refine": "all", "refine_passes": passes}}, LooseDetector())
+    assert len(calls) == (1 + passes) * len(truths)  # the detector's crop, then re-crops
     true_boxes = np.array([u.box for u in truths[-1].users
                            if u.box is not None and u.keypoints is not None])
-    first, second = calls[-2], calls[-1]
-    # the loose first crop overlaps its vehicle's true box by ~0.5; the re-crop closely
+    first, last = calls[-1 - passes], calls[-1]
+    # the loose first crop overlaps its vehicle's true box by ~0.5; the re-crops closely
     iou1 = box_iou(first, true_boxes).max(axis=1)
-    iou2 = box_iou(second, true_boxes).max(axis=1)
+    iou2 = box_iou(last, true_boxes).max(axis=1)
     assert np.median(iou1) < 0.6 and np.median(iou2) > 0.8, (iou1, iou2)
     calls0, truths0, _, _ = _run_recorded({"keypoints": {"refine": "off"}}, LooseDetector())
     assert len(calls0) == len(truths0)
