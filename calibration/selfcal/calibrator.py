@@ -110,6 +110,12 @@ class SelfCalConfig:
         publish_min_vehicles: vehicles needed before the first camera version.
         publish_improvement: a new version needs the support score to drop by this
             fraction.
+        publish_stable: the first version (and the first after a moved camera) waits until
+            this many consecutive estimates, the newest resting on more vehicles than the
+            oldest, agree on f and height within ``publish_stable_rel`` (1: publish the
+            first estimate with enough vehicles). Early solves can sit in the wrong branch
+            of the f / tilt ambiguity with an uncertainty that does not show it.
+        publish_stable_rel: relative spread (max / min − 1) allowed for that agreement.
         max_rmse_sigmas: a fit whose inlier reprojection RMSE exceeds this many noise
             levels is not trusted (the camera is re-bootstrapped at the next refinement).
         max_history: refinement summaries kept in ``history`` (the oldest are dropped).
@@ -148,6 +154,8 @@ class SelfCalConfig:
     goal_angle_deg: float = 0.3
     publish_min_vehicles: int = 5
     publish_improvement: float = 0.1
+    publish_stable: int = 3
+    publish_stable_rel: float = 0.05
     max_rmse_sigmas: float = 4.0
     max_history: int = 1000
     moved_window: int = 10
@@ -767,6 +775,20 @@ class SelfCalibrator:
             support=support if np.isfinite(support) else math.inf,
         )
 
+    def _stable(self) -> bool:
+        """The newest ``publish_stable`` estimates (since the last restart) agree."""
+        k = self.config.publish_stable
+        recent = self.history[-k:]
+        if k <= 1:
+            return True
+        if len(recent) < k or recent[-1]["n_vehicles"] <= recent[0]["n_vehicles"]:
+            return False
+        for key in ("f_px", "camera_height_m"):
+            v = [float(h[key]) for h in recent]
+            if min(v) <= 0 or max(v) / min(v) - 1.0 > self.config.publish_stable_rel:
+                return False
+        return True
+
     def _maybe_publish(self, est: SelfCalEstimate) -> None:
         cfg = self.config
         if est.n_vehicles < cfg.publish_min_vehicles or not np.isfinite(est.support):
@@ -777,6 +799,8 @@ class SelfCalibrator:
             and not self._rebase
             and est.support > (1.0 - cfg.publish_improvement) * pub.support
         ):
+            return
+        if (pub is None or self._rebase) and not self._stable():
             return
         self._rebase = False  # a moved camera's first estimate replaces the old camera
         self._version += 1
