@@ -111,8 +111,8 @@ class SelfCalConfig:
         publish_improvement: a new version needs the support score to drop by this
             fraction.
         publish_stable: the first version (and the first after a moved camera) waits until
-            this many consecutive estimates, the newest resting on more vehicles than the
-            oldest, agree on f and height within ``publish_stable_rel`` (1: publish the
+            this many consecutive estimates, the newest resting on more observations than
+            the oldest, agree on f and height within ``publish_stable_rel`` (1: publish the
             first estimate with enough vehicles). Early solves can sit in the wrong branch
             of the f / tilt ambiguity with an uncertainty that does not show it.
         publish_stable_rel: relative spread (max / min − 1) allowed for that agreement.
@@ -318,6 +318,8 @@ class SelfCalibrator:
         self._published: SelfCalEstimate | None = None
         self._version = 0
         self.history: list[dict[str, Any]] = []
+        #: the latest estimates before the first version: (observations, f, height)
+        self._candidates: list[tuple[int, float, float]] = []
         self.n_seen = 0
         # Camera-moved detection: (track id, residual px) of the newest vehicles, and the
         # residuals of the vehicles before them (the reference).
@@ -492,6 +494,7 @@ class SelfCalibrator:
         self._estimate = None
         self._recent.clear()
         self._reference.clear()
+        self._candidates.clear()
         self._rebase = True
 
     # --- estimation -------------------------------------------------------------------------
@@ -775,16 +778,18 @@ class SelfCalibrator:
             support=support if np.isfinite(support) else math.inf,
         )
 
-    def _stable(self) -> bool:
-        """The newest ``publish_stable`` estimates (since the last restart) agree."""
+    def _stable(self, est: SelfCalEstimate) -> bool:
+        """``est`` and the estimates before it (since the last restart) agree, and the
+        newest rests on more evidence (observations) than the oldest."""
         k = self.config.publish_stable
-        recent = self.history[-k:]
+        self._candidates.append((est.n_observations, est.f, est.height))
+        del self._candidates[:-max(k, 1)]
         if k <= 1:
             return True
-        if len(recent) < k or recent[-1]["n_vehicles"] <= recent[0]["n_vehicles"]:
+        if len(self._candidates) < k or self._candidates[-1][0] <= self._candidates[0][0]:
             return False
-        for key in ("f_px", "camera_height_m"):
-            v = [float(h[key]) for h in recent]
+        for col in (1, 2):
+            v = [c[col] for c in self._candidates]
             if min(v) <= 0 or max(v) / min(v) - 1.0 > self.config.publish_stable_rel:
                 return False
         return True
@@ -800,7 +805,7 @@ class SelfCalibrator:
             and est.support > (1.0 - cfg.publish_improvement) * pub.support
         ):
             return
-        if (pub is None or self._rebase) and not self._stable():
+        if (pub is None or self._rebase) and not self._stable(est):
             return
         self._rebase = False  # a moved camera's first estimate replaces the old camera
         self._version += 1

@@ -238,16 +238,16 @@ def test_versions_are_published_only_on_better_support(hd_calibrator) -> None:
     assert cal.version == before
 
 
-def _published_versions(cal: SelfCalibrator, seq: list[tuple[int, float, float]]) -> list[int]:
-    """Offer the calibrator estimates (vehicles, f px, height m) as its refinements would;
-    the version after each."""
+def _published_versions(cal: SelfCalibrator, seq: list[tuple]) -> list[int]:
+    """Offer the calibrator estimates (vehicles, f px, height m[, observations]) as its
+    refinements would; the version after each."""
     from calibration.selfcal.calibrator import SelfCalEstimate
 
     out = []
-    for n, f, h in seq:
+    for n, f, h, *obs in seq:
         est = SelfCalEstimate(synth_camera(f, h, 16.0, 1.0, (320, 240)), f, h,
                               math.radians(16.0), math.radians(1.0), 0.0, np.eye(4) * 1e-4,
-                              n, 8 * n, 1.5, False, 5.0)
+                              n, obs[0] if obs else 8 * n, 1.5, False, 5.0)
         cal.history.append(est.summary())
         cal._maybe_publish(est)
         out.append(cal.version)
@@ -258,16 +258,20 @@ def test_first_version_waits_for_estimates_that_agree() -> None:
     """The real clip video03: the first solves sat in the wrong branch of the f / tilt
     ambiguity (f 990 px, then 820) before settling near 480 px; published at once, their
     speeds were twice too high. The first version now waits for three consecutive
-    estimates within 5 % that rest on a growing number of vehicles."""
+    estimates within 5 % that rest on a growing number of observations."""
     clip = [(6, 993.0, 8.85), (7, 918.0, 9.07), (10, 817.0, 8.83), (12, 510.0, 8.53),
             (12, 490.0, 8.45), (13, 482.0, 8.46), (16, 475.0, 8.41)]
     versions = _published_versions(SelfCalibrator((320, 240)), clip)
     assert versions == [0, 0, 0, 0, 0, 0, 1]
     eager = SelfCalibrator((320, 240), config=SelfCalConfig(publish_stable=1))
     assert _published_versions(eager, clip)[0] == 1
-    # agreeing estimates on the same vehicles (a refinement with nothing new) wait too
+    # agreeing estimates on nothing new (a refinement without observations) wait too...
     same = [(8, 500.0, 8.4)] * 4
     assert _published_versions(SelfCalibrator((320, 240)), same) == [0, 0, 0, 0]
+    # ...but more observations of the same vehicles count (another run of the clip)
+    more = [(16, 444.0, 8.3, 120), (16, 412.0, 8.1, 126), (16, 421.0, 8.1, 131),
+            (16, 425.0, 8.1, 137)]
+    assert _published_versions(SelfCalibrator((320, 240)), more) == [0, 0, 0, 1]
 
 
 def test_unknown_class_raises_and_sparse_observations_are_skipped() -> None:
