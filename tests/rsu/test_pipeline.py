@@ -9,6 +9,7 @@ answers. The networks' own accuracy is scored in their benchmarks and the demo.
 from __future__ import annotations
 
 import math
+from collections import Counter
 
 import numpy as np
 import pytest
@@ -295,6 +296,40 @@ def _observations_fed(config: dict, detector, keypoints=None, frames: int = 24) 
         pipe.process(Frame(img, TS0 + float(t), k, truth))
     pipe.close()
     return len(fed)
+
+
+def test_a_track_the_calibrator_holds_enough_of_is_neither_fed_nor_re_cropped() -> None:
+    """The calibrator keeps ``max_obs_per_track`` observations of a track and refuses the
+    rest: a vehicle standing at a light for a minute was re-cropped twice and submitted
+    every observation period all the same (most of the calibration's keypoint cost)."""
+    from rsu.sim.scenario import load_scenario
+    from rsu.sim.simulation import Simulation
+
+    sim = Simulation(load_scenario("highway"), seed=0)
+    det = TruthDetector()
+    pipe = EdgePipeline(validate_config({"zenoh": {"enabled": False},
+                                         "calibration": {"observe_every_s": 0.05}}, "test"),
+                        image_size=sim.size, detector=det,
+                        keypoints=TruthKeypoints(det, 0.5))
+    fed = []
+    pipe.selfcal.submit = fed.append  # count, without running the solver
+    cap = pipe.selfcal.calibrator.config.max_obs_per_track
+    full_since: dict[int, float] = {}  # track → frame time it was fed its last observation
+    recropped_after_full = 0
+    for k, t in enumerate(sim.frame_times(60 / sim.fps, start=20.0)):
+        img, truth = sim.render_at(float(t))
+        det.truth = truth
+        ts = TS0 + float(t)
+        pipe.process(Frame(img, ts, k, truth))
+        for tid, info in pipe.tracks.items():
+            if tid in full_since and info.last_refine_t > full_since[tid]:
+                recropped_after_full += 1
+            if info.n_fed == cap and tid not in full_since:
+                full_since[tid] = ts
+    pipe.close()
+    per_track = Counter(o.track_id for o in fed)
+    assert max(per_track.values()) == cap and len(full_since) >= 5  # measured: 9 tracks
+    assert recropped_after_full == 0
 
 
 def test_only_well_framed_vehicles_of_settled_class_feed_the_self_calibration() -> None:
