@@ -778,12 +778,10 @@ class SelfCalibrator:
             support=support if np.isfinite(support) else math.inf,
         )
 
-    def _stable(self, est: SelfCalEstimate) -> bool:
-        """``est`` and the estimates before it (since the last restart) agree, and the
-        newest rests on more evidence (observations) than the oldest."""
+    def _stable(self) -> bool:
+        """The last ``publish_stable`` candidate estimates (since the last restart) agree,
+        and the newest rests on more evidence (observations) than the oldest."""
         k = self.config.publish_stable
-        self._candidates.append((est.n_observations, est.f, est.height))
-        del self._candidates[:-max(k, 1)]
         if k <= 1:
             return True
         if len(self._candidates) < k or self._candidates[-1][0] <= self._candidates[0][0]:
@@ -805,8 +803,11 @@ class SelfCalibrator:
             and est.support > (1.0 - cfg.publish_improvement) * pub.support
         ):
             return
-        if (pub is None or self._rebase) and not self._stable(est):
-            return
+        if pub is None or self._rebase:
+            self._candidates.append((est.n_observations, est.f, est.height))
+            del self._candidates[:-max(cfg.publish_stable, 1)]
+            if not self._stable():
+                return
         self._rebase = False  # a moved camera's first estimate replaces the old camera
         self._version += 1
         published = SelfCalEstimate(**{**est.__dict__, "version": self._version})
