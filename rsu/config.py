@@ -99,6 +99,14 @@ class KeypointConfig(BaseModel):
         "on CenterNet boxes f +2.6 / +6.0 % after 60 s of two traffic seeds with one "
         "pass, +1.2 / +2.8 % with two."
     )
+    occluded: Literal["drop_visible", "drop", "keep"] = Field(
+        "drop_visible", description="Keypoints that fall inside the box of a nearer road "
+        "user (its box bottom lower in the image), where a vehicle queued behind another "
+        "gets the nearer one's wheels and lights: drop_visible drops those the network "
+        "calls visible, drop all of them, keep none. Fixed true camera, 30 s of the "
+        "simulated intersection: position 1.02 → 0.94 m on CenterNet boxes, 0.40 → 0.34 m "
+        "on true boxes."
+    )
     max_per_frame: int | None = Field(
         4, ge=1, le=256, description="Keypoint budget: at most this many vehicles per frame "
         "(those longest without keypoints first); the others coast on their ground filter "

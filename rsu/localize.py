@@ -360,6 +360,41 @@ def implied_box(keypoints_px: FloatArray) -> FloatArray:
     return box
 
 
+def in_front_of(
+    keypoints_px: FloatArray, boxes: FloatArray, margin: float = 0.05
+) -> NDArray[np.bool_]:
+    """(N, 12) True where keypoint j of road user i lies inside the box of another road
+    user k that is nearer the camera: k's box bottom is lower in the image than i's by
+    more than ``margin`` of i's box height (on a ground plane seen from above, the lower
+    bottom edge is the nearer object). ``keypoints_px`` (N, 12, 2) may hold NaN rows
+    (users without keypoints, which still occlude); ``boxes`` (N, 4) x1, y1, x2, y2 px.
+
+    What it catches: a vehicle queued behind another one that hides its lower half. The
+    network, shown a crop where the nearer car's wheels and lights sit where the hidden
+    vehicle's would be, calls those visible and places them on the nearer car: the fit
+    then puts the hidden vehicle a metre or two too near. Such a keypoint is better
+    dropped than trusted.
+    """
+    kp = np.asarray(keypoints_px, dtype=np.float64)
+    bx = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+    if kp.shape != (len(bx), 12, 2):
+        raise InputError(
+            f"in_front_of: keypoints expected shape ({len(bx)}, 12, 2), got {kp.shape}")
+    if not 0 <= margin < 1:
+        raise InputError(f"in_front_of: margin must be in [0, 1), got {margin}")
+    n = len(bx)
+    if n < 2:
+        return np.zeros((n, 12), bool)
+    height = bx[:, 3] - bx[:, 1]
+    nearer = bx[None, :, 3] > bx[:, None, 3] + margin * height[:, None]  # [i, k]
+    np.fill_diagonal(nearer, False)
+    x, y = kp[..., 0][:, None, :], kp[..., 1][:, None, :]  # (N, 1, 12)
+    with np.errstate(invalid="ignore"):
+        inside = ((x >= bx[None, :, 0, None]) & (x <= bx[None, :, 2, None])
+                  & (y >= bx[None, :, 1, None]) & (y <= bx[None, :, 3, None]))  # [i, k, j]
+    return np.any(inside & nearer[..., None], axis=1)
+
+
 def box_agreement(keypoints_px: FloatArray, boxes: FloatArray) -> FloatArray:
     """(N,) IoU of each detection box (N, 4) with the box its keypoints (N, 12, 2) imply.
 

@@ -33,7 +33,14 @@ from calibration.selfcal import SelfCalConfig, SelfCalibrator, VehicleObservatio
 from calibration.templates import TEMPLATES, VEHICLE_CLASSES, load_templates
 from rsu.config import RsuConfig
 from rsu.detections import Detections, box_iou
-from rsu.localize import box_agreement, box_ground_points, implied_box, localize
+from rsu.localize import (
+    MIN_SCORE,
+    box_agreement,
+    box_ground_points,
+    implied_box,
+    in_front_of,
+    localize,
+)
 from rsu.messages import (
     CalibrationMessage,
     Message,
@@ -543,6 +550,12 @@ class EdgePipeline:
                     info = self._track(int(tids[row]), frame.ts)
                     info.last_kp_t = frame.ts
                     info.vote(VEHICLE_CLASSES[int(kps.class_id[k])], float(kps.class_score[k]))
+        if kps is not None and self.config.keypoints.occluded != "keep":
+            hidden = in_front_of(kp_xy, boxes)
+            if self.config.keypoints.occluded == "drop_visible":
+                hidden &= kp_score >= MIN_SCORE
+            kp_xy[hidden] = np.nan
+            kp_score[hidden] = 0.0
         t0 = lap("keypoints", t0)
         if to_ref is not None and n:
             boxes = np.column_stack([apply_transform(boxes[:, :2], to_ref),

@@ -215,3 +215,56 @@ def test_hidden_keypoints_placed_by_the_network_sharpen_the_fit(camera) -> None:
     assert not np.any(localize(camera, kp, few, classes, boxes).from_keypoints)
     with pytest.raises(InputError, match="hidden_weight"):
         localize(camera, kp, scores, classes, boxes, hidden_weight=1.5)
+
+
+def test_in_front_of_flags_keypoints_inside_a_nearer_box_only() -> None:
+    from rsu.localize import in_front_of
+
+    far = [100.0, 100.0, 300.0, 200.0]
+    near = [150.0, 150.0, 350.0, 260.0]  # bottom 60 px lower: nearer the camera
+    kp = np.full((2, 12, 2), np.nan)
+    kp[0, :4] = [[200, 180], [120, 120], [349, 259], [360, 180]]  # in, out, in (edge), out
+    kp[1, :2] = [[200, 180], [120, 190]]  # inside the far box: the far one hides nothing
+    hidden = in_front_of(kp, np.array([far, near]))
+    assert hidden[0].tolist() == [True, False, True] + [False] * 9
+    assert not hidden[1].any()
+    # about the same depth (bottoms within 5 % of the far box's height): nothing hidden
+    level = [150.0, 150.0, 350.0, 204.0]
+    assert not in_front_of(kp, np.array([far, level])).any()
+    assert in_front_of(kp, np.array([far, level]), margin=0.0)[0, 0]
+    assert in_front_of(kp[:1], np.array([far])).shape == (1, 12)
+    with pytest.raises(InputError, match="in_front_of"):
+        in_front_of(kp, np.array([far]))
+    with pytest.raises(InputError, match="margin"):
+        in_front_of(kp, np.array([far, near]), margin=1.0)
+
+
+def test_dropping_keypoints_a_nearer_car_took_recovers_the_hidden_car(camera) -> None:
+    """A car queued 3 m behind another in the same lane, the camera looking along it: the
+    nearer car hides the far one's wheels and lights, and the network puts them on the
+    nearer car's (score 1). Eight of twelve keypoints wrong is more than the robust fit
+    can shrug off: trusted, they place the hidden car metres off; dropping the keypoints
+    inside the nearer car's box leaves the roof, which places it right."""
+    from rsu.localize import in_front_of
+
+    rng = np.random.default_rng(5)
+    poses = [(0.0, 50.0, 0.0), (0.0, 47.0, 0.0)]  # hidden (far), nearer
+    kp, boxes = synth(camera, poses, ["car", "car"], rng, noise_px=0.5)
+    scores = np.ones((2, 12))
+    behind = in_front_of(kp, boxes)
+    assert behind[0, :8].all() and not behind[0, 8:].any() and not behind[1].any()
+    mistaken = kp.copy()
+    mistaken[0, behind[0]] = kp[1, behind[0]]  # placed on the nearer car's
+    trusted = localize(camera, mistaken, scores, ["car", "car"], boxes)
+    drop = in_front_of(mistaken, boxes)
+    np.testing.assert_array_equal(drop, behind)
+    cleaned = mistaken.copy()
+    cleaned[drop] = np.nan
+    fixed = localize(camera, cleaned, scores, ["car", "car"], boxes)
+    err_trusted = np.hypot(*(trusted.xy[0] - poses[0][:2]))
+    err_fixed = np.hypot(*(fixed.xy[0] - poses[0][:2]))
+    assert fixed.from_keypoints[0]
+    # measured: 2.23 m trusted, 0.08 m with the keypoints dropped
+    assert err_fixed < 0.3, err_fixed
+    assert err_trusted > 1.5, err_trusted
+    np.testing.assert_allclose(fixed.xy[1], poses[1][:2], atol=0.3)

@@ -438,3 +438,60 @@ def test_standing_still_needs_a_full_window_without_gaps() -> None:
     for k in range(1, 26):
         moving = info.standing_still(1.6 + k / 25, 100.0 + 0.2 * k, 200.0, 1.0, 2.0)
     assert not moving  # 5 px in the last second
+
+
+class QueueScene:
+    """Two parked cars in one lane, the far one 3 m behind the near one (the camera looks
+    along the lane): boxes and keypoints projected from the car template, the far car's
+    eight keypoints the near one hides put on the near car's, score 0.9 (what the network
+    does with such a crop)."""
+
+    name = "queue"
+
+    def __init__(self, camera) -> None:
+        from rsu.localize import in_front_of
+        from tests.rsu.test_localize import synth
+
+        self.poses = [(0.0, 50.0, 0.0), (0.0, 47.0, 0.0)]
+        kp, self.boxes = synth(camera, self.poses, ["car", "car"], np.random.default_rng(2),
+                               noise_px=0.3)
+        behind = in_front_of(kp, self.boxes)
+        assert behind[0, :8].all()
+        kp[0, behind[0]] = kp[1, behind[0]]
+        self.kp = kp
+
+    def detect(self, image):
+        return Detections(self.boxes.copy(), np.full(2, 0.9), np.full(2, class_id("car")))
+
+    def predict(self, image, boxes):
+        b = np.asarray(boxes, float).reshape(-1, 4)
+        rows = [int(np.argmax(box_iou(r[None], self.boxes)[0])) for r in b]
+        n = len(b)
+        return Keypoints(self.kp[rows].astype(np.float32), np.full((n, 12), 0.9, np.float32),
+                         np.ones((n, 12), bool), np.zeros(n, np.int64), np.ones(n, np.float32),
+                         b.astype(np.float32))
+
+
+@pytest.mark.parametrize("occluded", ["keep", "drop_visible"])
+def test_keypoints_a_nearer_car_took_do_not_place_the_car_behind_it(occluded) -> None:
+    from calibration.camera import Camera
+
+    cam = Camera.from_pose(1000.0, 8.0, math.radians(18), math.radians(1), cx=640, cy=360,
+                           image_size=(1280, 720))
+    scene = QueueScene(cam)
+    cfg = validate_config({**fixed_camera(cam), "zenoh": {"enabled": False},
+                           "keypoints": {"occluded": occluded}}, "test")
+    assert validate_config({}, "test").keypoints.occluded == "drop_visible"  # the default
+    pipe = EdgePipeline(cfg, image_size=(1280, 720), detector=scene, keypoints=scene)
+    img = np.zeros((720, 1280, 3), np.uint8)
+    for k in range(10):
+        res = pipe.process(Frame(img, TS0 + k / 25.0, k))
+    pipe.close()
+    far = int(np.argmin(res.detections.xyxy[:, 3]))
+    err = np.hypot(*(res.ground_xy[far] - scene.poses[0][:2]))
+    near_err = np.hypot(*(res.ground_xy[1 - far] - scene.poses[1][:2]))
+    assert near_err < 0.3, near_err
+    if occluded == "keep":
+        assert err > 1.5, err  # measured 2.35 m: the near car's wheels pull it in
+    else:
+        assert err < 0.3, err  # measured 0.03 m
