@@ -18,6 +18,7 @@ It was trained on the simulator only: on real footage use ``fastestdet`` or ``yo
 from __future__ import annotations
 
 import logging
+import math
 import os
 from pathlib import Path
 from typing import Any
@@ -33,13 +34,21 @@ from rsu.errors import ConfigError, ModelError
 log = logging.getLogger(__name__)
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "keypoints" / "models" / "detector.onnx"
+#: ONNX metadata key: the factor by which a model's vertical box outputs exceed the input
+#: image's. The shipped model was trained on targets scaled by the frame's x factor in both
+#: axes (576/1280 = 0.45 where the image shrinks by 320/720 = 0.444 in y), so its rows and
+#: heights come out 1.0125 times too large: 4-5 px low in the lower half of a 720-p frame,
+#: about a metre too near at 50 m. Models exported since the fix carry 1.0; a model
+#: without the key is read as 1.0.
+BOX_Y_SCALE_KEY = "rsu.box_y_scale"
 _CLASS_IDS = np.array([CLASS_IDS[c] for c in DET_CLASSES], np.int64)
 
 
 def decode_centernet(peaks: np.ndarray, reg: np.ndarray, image_size: tuple[int, int], *,
                      score_threshold: float = 0.3, nms_threshold: float = 0.6,
                      max_detections: int = 200,
-                     contained_threshold: float | None = 0.7) -> Detections:
+                     contained_threshold: float | None = 0.7,
+                     y_scale: float = 1.0) -> Detections:
     """Boxes from the two network outputs (see the module docstring).
 
     Args:
@@ -49,6 +58,8 @@ def decode_centernet(peaks: np.ndarray, reg: np.ndarray, image_size: tuple[int, 
         contained_threshold: drop a box lying this much inside a larger one (a peak on a
             truck's cab besides the one on the truck: :func:`suppress_contained`); None:
             keep them.
+        y_scale: how much the model's vertical outputs (centre row and height) exceed the
+            input image's: the model's ``rsu.box_y_scale`` (:data:`BOX_Y_SCALE_KEY`).
     """
     p = np.asarray(peaks, np.float32)
     r = np.asarray(reg, np.float32)
@@ -69,7 +80,7 @@ def decode_centernet(peaks: np.ndarray, reg: np.ndarray, image_size: tuple[int, 
     cx, cy = (ix + ox) * STRIDE, (iy + oy) * STRIDE
     bw, bh = np.exp(np.clip(lw, -3, 6)) * STRIDE, np.exp(np.clip(lh, -3, 6)) * STRIDE
     in_w, in_h = w * STRIDE, h * STRIDE
-    sx, sy = image_size[0] / in_w, image_size[1] / in_h
+    sx, sy = image_size[0] / in_w, image_size[1] / in_h / y_scale
     xyxy = np.column_stack([(cx - bw / 2) * sx, (cy - bh / 2) * sy,
                             (cx + bw / 2) * sx, (cy + bh / 2) * sy])
     xyxy[:, [0, 2]] = xyxy[:, [0, 2]].clip(0, image_size[0])
@@ -127,6 +138,14 @@ class CenterNetDetector:
             raise ModelError(f"{path}: not a CenterNet detector export (input "
                              f"{[i.shape for i in inputs]}, outputs {names})")
         self._input = inputs[0].name
+        meta = self.session.get_modelmeta().custom_metadata_map or {}
+        try:
+            self.y_scale = float(meta.get(BOX_Y_SCALE_KEY, "1.0"))
+        except ValueError:
+            self.y_scale = math.nan
+        if not 0.9 <= self.y_scale <= 1.1:
+            raise ModelError(f"{path}: metadata {BOX_Y_SCALE_KEY}="
+                             f"{meta.get(BOX_Y_SCALE_KEY)!r} is not a factor in [0.9, 1.1]")
         self.score_threshold = float(score_threshold)
         self.nms_threshold = float(nms_threshold)
         self.contained_threshold = contained_threshold
@@ -153,7 +172,8 @@ class CenterNetDetector:
         return decode_centernet(peaks, reg, (frame.shape[1], frame.shape[0]),
                                 score_threshold=self.score_threshold,
                                 nms_threshold=self.nms_threshold,
-                                contained_threshold=self.contained_threshold)
+                                contained_threshold=self.contained_threshold,
+                                y_scale=self.y_scale)
 
 
 def create(model: str | None, **options: Any) -> CenterNetDetector:

@@ -398,12 +398,32 @@ def train_detector(frames: FrameSet, out: str | Path, cfg: DetTrainConfig,
     return summary
 
 
-def export_onnx(net: CenterNetSmall, path: str | Path) -> Path:
-    """Export with the in-graph 3×3 peak NMS (see the module docstring)."""
+def export_onnx(net: CenterNetSmall, path: str | Path, *, box_y_scale: float = 1.0) -> Path:
+    """Export with the in-graph 3×3 peak NMS (see the module docstring); ``box_y_scale``
+    goes into the model's metadata (:data:`rsu.detect.centernet.BOX_Y_SCALE_KEY`): 1.0 for
+    a model trained on the per-axis targets ``rsu.detect.simframes`` writes now."""
     path = Path(path)
     wrapper = ExportWrapper(net).eval()
     w, h = FRAME_SIZE
     dummy = torch.zeros(1, 3, h, w)
     torch.onnx.export(wrapper, (dummy,), str(path), input_names=["images"],
                       output_names=["peaks", "reg"], opset_version=17, dynamo=False)
+    set_box_y_scale(path, box_y_scale)
     return path
+
+
+def set_box_y_scale(path: str | Path, value: float) -> None:
+    """Write ``value`` as the ONNX model's ``rsu.box_y_scale`` metadata, in place (the
+    weights are untouched). The shipped model carries 1.0125: it was trained on frame
+    targets scaled by the x factor in both axes (DETECTOR_CARD.md, "Box y scale")."""
+    import onnx
+
+    from rsu.detect.centernet import BOX_Y_SCALE_KEY
+
+    model = onnx.load(str(path))
+    props = [p for p in model.metadata_props if p.key != BOX_Y_SCALE_KEY]
+    del model.metadata_props[:]
+    model.metadata_props.extend(props)
+    entry = model.metadata_props.add()
+    entry.key, entry.value = BOX_Y_SCALE_KEY, f"{float(value):.6g}"
+    onnx.save(model, str(path))

@@ -139,9 +139,13 @@ def randomised_scenario(name: str, rng: np.random.Generator, duration: float) ->
                                  "duration": min(sc.duration, duration)})
 
 
-def frame_targets(truth: object, depth: object, scale: float, *, min_visible: float = 0.2,
-                  min_vehicle_px: float = 6.0, min_pedestrian_px: float = 10.0) -> FrameTargets:
-    """Targets of one rendered frame; sizes in full-frame pixels, boxes scaled by ``scale``."""
+def frame_targets(truth: object, depth: object, scale: float | tuple[float, float], *,
+                  min_visible: float = 0.2, min_vehicle_px: float = 6.0,
+                  min_pedestrian_px: float = 10.0) -> FrameTargets:
+    """Targets of one rendered frame; sizes in full-frame pixels, boxes scaled by ``scale``
+    (one factor, or (x, y) factors for a frame resized to another aspect ratio)."""
+    sx, sy = (scale, scale) if np.isscalar(scale) else scale  # type: ignore[misc]
+    factor = np.array([sx, sy, sx, sy], float)
     owners = depth.owner_map()  # type: ignore[attr-defined]
     ids = owners[owners >= 0]
     counts = np.bincount(ids.ravel(), minlength=1) if ids.size else np.zeros(1, np.int64)
@@ -155,7 +159,7 @@ def frame_targets(truth: object, depth: object, scale: float, *, min_visible: fl
         vis = (counts[u.id] if u.id < len(counts) else 0) / area
         ped = u.cls == "pedestrian"
         small = (h < min_pedestrian_px) if ped else (min(w, h) < min_vehicle_px)
-        boxes.append(b * scale)
+        boxes.append(b * factor)
         klass.append(1 if ped else 0)
         ignore.append(bool(vis < (0.5 * min_visible if ped else min_visible) or small))
     return FrameTargets(np.array(boxes, np.float32).reshape(-1, 4),
@@ -186,8 +190,11 @@ def iter_clip_frames(seed: int, clip: int, *, frames_per_clip: int = 24,
         sim = Simulation(load_scenario(name), seed=clip // len(scenarios),
                          with_conflicts=False)
         step = max((sim.scenario.duration - start - 2.0) / frames_per_clip, 0.1)
-    w, _h = sim.size
-    scale = size[0] / w
+    w, h = sim.size
+    # Per axis: 1280×720 frames stored at 576×320 shrink by 0.45 in x and 0.444 in y. (The
+    # shipped detector was trained on targets scaled by the x factor in both axes, see
+    # DETECTOR_CARD.md "Box y scale".)
+    scale = (size[0] / w, size[1] / h)
     for k in range(frames_per_clip):
         t = start + step * k + float(rng.uniform(0, step))
         img, truth, depth = sim.render_layers(t)

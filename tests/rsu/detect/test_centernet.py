@@ -41,6 +41,45 @@ def test_decode_recovers_boxes_in_frame_pixels() -> None:
     np.testing.assert_allclose(d.confidence, [0.9, 0.6], atol=1e-6)
 
 
+def test_decode_divides_rows_and_heights_by_the_model_y_scale() -> None:
+    peaks, reg = _outputs([(0, 0.9, 100.5, 200.25, 40, 24)])
+    plain = decode_centernet(peaks, reg, (1280, 720)).xyxy[0]
+    scaled = decode_centernet(peaks, reg, (1280, 720), y_scale=1.0125).xyxy[0]
+    np.testing.assert_allclose(scaled[[0, 2]], plain[[0, 2]], atol=1e-4)
+    np.testing.assert_allclose(scaled[[1, 3]], plain[[1, 3]] / 1.0125, atol=1e-3)
+
+
+@pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="shipped detector model not built")
+def test_shipped_model_boxes_sit_on_the_true_rows(held_out_frames) -> None:
+    """The shipped model was trained on targets scaled by 0.45 in both axes while its
+    frames shrink by 0.444 in y: its metadata says 1.0125 and the decoder divides it out.
+    Read without it, its boxes sit 1.8 px (top) and 2.5 px (bottom) low; with it, 0.4 /
+    0.2 px (medians over the 34 held-out vehicles matched at IoU ≥ 0.5; 2.6 / 4.1 px
+    against 0.2 / 1.2 px over 55 s of the intersection at traffic seed 2)."""
+    from rsu.detect.simframes import frame_targets
+
+    det = CenterNetDetector()
+    assert det.y_scale == pytest.approx(1.0125)
+    off = {1.0125: [], 1.0: []}
+    for img, truth, depth in held_out_frames:
+        tg = frame_targets(truth, depth, 1.0)
+        want = tg.boxes[~tg.ignore & (tg.cls == 0)]
+        for ys in off:
+            det.y_scale = ys
+            got = det.detect(img).xyxy
+            if not len(got) or not len(want):
+                continue
+            iou = box_iou(got, want)
+            for k in range(len(got)):
+                j = int(np.argmax(iou[k]))
+                if iou[k, j] >= 0.5:
+                    off[ys].append(got[k] - want[j])
+    fixed, raw = np.median(off[1.0125], axis=0), np.median(off[1.0], axis=0)
+    assert len(off[1.0125]) >= 20
+    assert abs(fixed[1]) < 1.0 and abs(fixed[3]) < 1.0, fixed
+    assert raw[3] > fixed[3] + 1.5, (raw, fixed)
+
+
 def test_decode_suppresses_double_peaks_and_clips() -> None:
     peaks, reg = _outputs([(0, 0.9, 100, 100, 60, 40), (0, 0.8, 104, 100, 60, 40),
                            (0, 0.7, 570, 310, 40, 40)])

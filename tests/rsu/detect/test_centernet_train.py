@@ -21,6 +21,7 @@ from rsu.detect.centernet_train import (  # noqa: E402
     giou_loss,
 )
 from rsu.detect.simframes import FRAME_SIZE, FrameTargets  # noqa: E402
+from rsu.errors import ModelError  # noqa: E402
 
 
 def test_targets_put_a_peak_and_the_box_size_at_the_centre_cell() -> None:
@@ -115,6 +116,17 @@ def test_onnx_export_matches_torch(tmp_path) -> None:
     # An untrained heat map is nearly flat, so float rounding can break a 3×3 tie
     # differently: allow a few cells kept by one side only.
     assert ((peaks_o > 0) != (pt > 0)).mean() < 0.005
+    # a model trained on the per-axis targets says so: its boxes are read unscaled
+    from rsu.detect.centernet import BOX_Y_SCALE_KEY, CenterNetDetector
+    from rsu.detect.centernet_train import set_box_y_scale
+
+    assert sess.get_modelmeta().custom_metadata_map[BOX_Y_SCALE_KEY] == "1"
+    assert CenterNetDetector(path).y_scale == 1.0
+    set_box_y_scale(path, 1.0125)
+    assert CenterNetDetector(path).y_scale == 1.0125
+    set_box_y_scale(path, 1.5)
+    with pytest.raises(ModelError, match="box_y_scale"):
+        CenterNetDetector(path)
 
 
 def test_training_pauses_resumes_and_restarts_its_schedule(tmp_path) -> None:
