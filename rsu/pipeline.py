@@ -198,8 +198,6 @@ class TrackInfo:
     class_votes: dict[str, float] = field(default_factory=dict)
     n_votes: int = 0
     last_obs_t: float = -math.inf
-    #: observations of this track submitted to the self-calibration
-    n_fed: int = 0
     state: GroundState | None = None
     dims: tuple[float, float, float] | None = None
     scale: float = 1.0
@@ -536,10 +534,10 @@ class EdgePipeline:
                     # at most once per observation period per track, fed or not, and not
                     # for a track the calibrator holds all the observations it keeps of
                     every = self.config.calibration.observe_every_s
-                    cap = self._selfcal_cap()
+                    wants = self.selfcal.calibrator.wants
                     due = big & np.array([
-                        frame.ts - info.last_refine_t >= every and info.n_fed < cap
-                        for info in (self._track(int(t), frame.ts) for t in tids)], bool)
+                        frame.ts - self._track(int(t), frame.ts).last_refine_t >= every
+                        and wants(int(t)) for t in tids], bool)
                 kps, crop_boxes = self._keypoints(image, boxes[big], due[big])
                 for row in np.flatnonzero(due):
                     self._track(int(tids[row]), frame.ts).last_refine_t = frame.ts
@@ -761,11 +759,11 @@ class EdgePipeline:
         if self.selfcal is None:
             return
         cfg = self.config.calibration
-        cap = self._selfcal_cap()
+        wants = self.selfcal.calibrator.wants
         for i in np.flatnonzero(is_kp):
             info = self.tracks[int(tids[i])]
             if ts - info.last_obs_t < cfg.observe_every_s or classes[i] not in self.templates \
-                    or info.n_fed >= cap:
+                    or not wants(int(tids[i])):
                 continue
             score = np.where(np.isfinite(kp_xy[i, :, 0]), kp_score[i], 0.0)
             score = np.where(score >= 0.5, score, 0.0)
@@ -775,12 +773,6 @@ class EdgePipeline:
             self.selfcal.submit(VehicleObservation(ts, int(tids[i]), classes[i],
                                                    np.column_stack([uv, score])))
             info.last_obs_t = ts
-            info.n_fed += 1
-
-    def _selfcal_cap(self) -> int:
-        """Observations per track the self-calibrator keeps (it refuses more): feeding,
-        and re-cropping keypoints for, a track beyond them is wasted work."""
-        return self.selfcal.calibrator.config.max_obs_per_track if self.selfcal else 0
 
     def _road_users(self, tids: np.ndarray, classes: list[str],
                     states: list[GroundState | None]) -> RoadUsers:

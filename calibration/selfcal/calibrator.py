@@ -343,6 +343,14 @@ class SelfCalibrator:
         live = sum(1 for tr in self._tracks.values() if any(o.active for o in tr.obs))
         return live + self._n_marg_tracks
 
+    def wants(self, track_id: int) -> bool:
+        """Whether an observation of ``track_id`` could still be kept: False once the
+        calibrator holds ``max_obs_per_track`` of it (it refuses the rest). True again after
+        a moved camera dropped the track. A cheap read, safe from another thread than the
+        one feeding :meth:`update` (producers use it to skip work on refused vehicles)."""
+        track = self._tracks.get(track_id)
+        return track is None or len(track.obs) < self.config.max_obs_per_track
+
     def update(self, obs: VehicleObservation) -> bool:
         """Take one observation; returns whether it was kept.
 
@@ -480,6 +488,11 @@ class SelfCalibrator:
             event["size_factor"],
             len(keep),
         )
+        self._forget(keep)
+
+    def _forget(self, keep: set[int]) -> None:
+        """Start over after a moved camera: drop every track but ``keep`` and every
+        estimate; the kept tracks' observations are re-placed by the next solve."""
         for tid in list(self._tracks):
             if tid not in keep:
                 del self._tracks[tid]

@@ -286,6 +286,22 @@ def test_unknown_class_raises_and_sparse_observations_are_skipped() -> None:
     assert cal.estimate() is None  # nothing to calibrate from
 
 
+def test_wants_says_which_tracks_the_calibrator_still_takes() -> None:
+    cal = SelfCalibrator((640, 480), config=SelfCalConfig(max_obs_per_track=3))
+    kp = np.zeros((12, 3))
+    kp[:, :2] = np.linspace(100, 300, 24).reshape(12, 2)
+    kp[:, 2] = 1.0
+    kept = []
+    for k in range(5):
+        assert cal.wants(7) == (k < 3)
+        kept.append(cal.update(VehicleObservation(k * 1.0, 7, "car", kp)))
+    assert kept == [True, True, True, False, False]
+    assert cal.wants(8)  # a vehicle never seen
+    cal._forget(set())  # what a moved camera does: the old vehicles are dropped...
+    assert cal.wants(7)  # ...and taken again
+    assert cal.update(VehicleObservation(6.0, 7, "car", kp))
+
+
 def test_outliers_are_rejected() -> None:
     f, h, tilt, roll = 900.0, 8.0, 20.0, 2.0
     cam = synth_camera(f, h, tilt, roll, (1280, 720))

@@ -301,7 +301,11 @@ def _observations_fed(config: dict, detector, keypoints=None, frames: int = 24) 
 def test_a_track_the_calibrator_holds_enough_of_is_neither_fed_nor_re_cropped() -> None:
     """The calibrator keeps ``max_obs_per_track`` observations of a track and refuses the
     rest: a vehicle standing at a light for a minute was re-cropped twice and submitted
-    every observation period all the same (most of the calibration's keypoint cost)."""
+    every observation period all the same (most of the calibration's keypoint cost). The
+    pipeline asks the calibrator (``wants``), so a vehicle it dropped after a moved
+    camera is fed again."""
+    from dataclasses import replace
+
     from rsu.sim.scenario import load_scenario
     from rsu.sim.simulation import Simulation
 
@@ -311,12 +315,21 @@ def test_a_track_the_calibrator_holds_enough_of_is_neither_fed_nor_re_cropped() 
                                          "calibration": {"observe_every_s": 0.05}}, "test"),
                         image_size=sim.size, detector=det,
                         keypoints=TruthKeypoints(det, 0.5))
+    cal = pipe.selfcal.calibrator
+    # the calibrator's own spacing (0.25 s) would refuse the test's 20-Hz observations
+    cal.config = replace(cal.config, min_track_dt=0.0)
     fed = []
-    pipe.selfcal.submit = fed.append  # count, without running the solver
-    cap = pipe.selfcal.calibrator.config.max_obs_per_track
+
+    def submit(obs) -> None:  # take them as the worker does, without running the solver
+        fed.append(obs)
+        cal.update(obs)
+
+    pipe.selfcal.submit = submit
+    cap = cal.config.max_obs_per_track
     full_since: dict[int, float] = {}  # track → frame time it was fed its last observation
     recropped_after_full = 0
-    for k, t in enumerate(sim.frame_times(60 / sim.fps, start=20.0)):
+    times = sim.frame_times(80 / sim.fps, start=20.0)
+    for k, t in enumerate(times[:60]):
         img, truth = sim.render_at(float(t))
         det.truth = truth
         ts = TS0 + float(t)
@@ -324,12 +337,22 @@ def test_a_track_the_calibrator_holds_enough_of_is_neither_fed_nor_re_cropped() 
         for tid, info in pipe.tracks.items():
             if tid in full_since and info.last_refine_t > full_since[tid]:
                 recropped_after_full += 1
-            if info.n_fed == cap and tid not in full_since:
+            if not cal.wants(tid) and tid not in full_since:
                 full_since[tid] = ts
-    pipe.close()
     per_track = Counter(o.track_id for o in fed)
     assert max(per_track.values()) == cap and len(full_since) >= 5  # measured: 9 tracks
     assert recropped_after_full == 0
+    # a moved camera makes the calibrator drop its vehicles: those still in view are fed
+    # again
+    cal._forget(set())
+    n_before = len(fed)
+    for k, t in enumerate(times[60:], start=60):
+        img, truth = sim.render_at(float(t))
+        det.truth = truth
+        pipe.process(Frame(img, TS0 + float(t), k, truth))
+    pipe.close()
+    again = {o.track_id for o in fed[n_before:]}
+    assert len(again & set(full_since)) >= 3, (again, set(full_since))
 
 
 def test_only_well_framed_vehicles_of_settled_class_feed_the_self_calibration() -> None:
