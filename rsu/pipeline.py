@@ -308,11 +308,44 @@ def _half_cores() -> int:
     return max(1, n // 2)
 
 
-def _touches_border(boxes: np.ndarray, size: tuple[int, int], margin: float = 2.0) -> np.ndarray:
-    """(N,) True where a box (N, 4) px reaches within ``margin`` px of the image border."""
+#: A box within this fraction of its longer side (2 px at least) of the image border is
+#: cut by it: the learned detector's boxes of a vehicle running out of the frame stop a
+#: few px short of the border (CenterNet: 1-14 px for a near truck 300 px long).
+BORDER_FRACTION = 0.03
+
+
+def _border_margin(boxes: np.ndarray) -> np.ndarray:
+    """(N,) px: how near the image border a box (N, 4) must come to count as cut by it."""
+    side = np.maximum(boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1])
+    return np.maximum(2.0, BORDER_FRACTION * side)
+
+
+def _cut_sides(boxes: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """(N, 4) bool: box (N, 4) cut by the left, top, right, bottom image border."""
     w, h = size
-    return ((boxes[:, 0] <= margin) | (boxes[:, 1] <= margin) | (boxes[:, 2] >= w - margin)
-            | (boxes[:, 3] >= h - margin))
+    m = _border_margin(boxes)
+    return np.column_stack([boxes[:, 0] <= m, boxes[:, 1] <= m, boxes[:, 2] >= w - m,
+                            boxes[:, 3] >= h - m])
+
+
+def _touches_border(boxes: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """(N,) True where a box (N, 4) px is cut by the image border (:func:`_cut_sides`)."""
+    return np.any(_cut_sides(boxes, size), axis=1)
+
+
+def _at_cut_edge(keypoints_px: np.ndarray, boxes: np.ndarray,
+                 size: tuple[int, int]) -> np.ndarray:
+    """(N, 12) True where a keypoint lies within the border margin of an image edge its
+    box is cut by. The network puts the keypoints of a vehicle's part outside the frame
+    (the rear lights of a truck driving in from below) on the frame's edge, called
+    visible: the template fit then fails or, worse, holds the vehicle there."""
+    w, h = size
+    cut = _cut_sides(boxes, size)
+    m = 2 * _border_margin(boxes)[:, None]
+    x, y = keypoints_px[..., 0], keypoints_px[..., 1]
+    with np.errstate(invalid="ignore"):
+        return ((cut[:, :1] & (x <= m)) | (cut[:, 1:2] & (y <= m))
+                | (cut[:, 2:3] & (x >= w - m)) | (cut[:, 3:] & (y >= h - m)))
 
 
 def _bearings_deg(geo: GeoReference | None, heading_rad: np.ndarray,
@@ -549,7 +582,7 @@ class EdgePipeline:
                     info.last_kp_t = frame.ts
                     info.vote(VEHICLE_CLASSES[int(kps.class_id[k])], float(kps.class_score[k]))
         if kps is not None and self.config.keypoints.occluded != "keep":
-            hidden = in_front_of(kp_xy, boxes)
+            hidden = in_front_of(kp_xy, boxes) | _at_cut_edge(kp_xy, boxes, self.image_size)
             if self.config.keypoints.occluded == "drop_visible":
                 hidden &= kp_score >= MIN_SCORE
             kp_xy[hidden] = np.nan

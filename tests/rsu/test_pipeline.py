@@ -518,3 +518,27 @@ def test_keypoints_a_nearer_car_took_do_not_place_the_car_behind_it(occluded) ->
         assert err > 1.5, err  # measured 2.35 m: the near car's wheels pull it in
     else:
         assert err < 0.3, err  # measured 0.03 m
+
+
+def test_a_box_short_of_the_border_by_a_few_percent_is_cut_and_its_edge_keypoints_dropped(
+) -> None:
+    from rsu.pipeline import _at_cut_edge, _cut_sides, _touches_border
+
+    size = (1280, 720)
+    boxes = np.array([
+        [800.0, 420.0, 1100.0, 712.0],  # a near truck, 8 px short of the bottom: cut
+        [800.0, 300.0, 830.0, 714.0 - 400],  # a small far car: inside
+        [1.5, 100.0, 40.0, 130.0],  # 1.5 px from the left edge: cut (2 px at least)
+    ])
+    np.testing.assert_array_equal(
+        _cut_sides(boxes, size),
+        [[False, False, False, True], [False, False, False, False], [True, False, False, False]])
+    np.testing.assert_array_equal(_touches_border(boxes, size), [True, False, True])
+    kp = np.full((3, 12, 2), np.nan)
+    kp[0, :3] = [[900, 710], [900, 704], [900, 690]]  # margin 9 px, keypoint zone 18 px
+    kp[1, :2] = [[810, 305], [815, 310]]
+    kp[2, :2] = [[3.0, 110.0], [20.0, 110.0]]  # zone 4 px
+    edge = _at_cut_edge(kp, boxes, size)
+    assert edge[0, :3].tolist() == [True, True, False] and not edge[0, 3:].any()
+    assert not edge[1].any()
+    assert edge[2, :2].tolist() == [True, False]
