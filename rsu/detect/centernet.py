@@ -153,7 +153,12 @@ class CenterNetDetector:
         self.track_thresholds = {
             "high_threshold": max(0.3, self.score_threshold),
             "low_threshold": self.score_threshold,
-            "new_track_threshold": max(0.35, self.score_threshold),
+            # A track starts on a peak of 0.45: with the boxes' vertical scale corrected,
+            # fixed true camera, 30 s of the intersection: identity switches 23 -> 17,
+            # position 0.82 -> 0.78 m, conflicts 7 -> 8 of 14 (precision 0.39 -> 0.50);
+            # the demo found as many conflicts as with 0.35. (Before the correction
+            # it cost the demo conflicts.)
+            "new_track_threshold": max(0.45, self.score_threshold),
             # Peaks of sure vehicles score 0.3-0.7: IoU × score would fall under the
             # tracker's match IoU and restart tracks (identity switches).
             "fuse_score": False,

@@ -136,6 +136,15 @@ def test_frame_set_round_trip_and_corrupt_file(tmp_path) -> None:
         FrameSet.load(tmp_path / "bad.npz")
 
 
+@pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="shipped detector model not built")
+def test_track_thresholds_follow_the_score_scale() -> None:
+    # a track starts on a peak of 0.45 (README, duplicate tracks), never below the
+    # detector's own threshold
+    assert CenterNetDetector().track_thresholds["new_track_threshold"] == 0.45
+    sure = CenterNetDetector(score_threshold=0.6).track_thresholds
+    assert sure["new_track_threshold"] == sure["low_threshold"] == 0.6
+
+
 def test_missing_or_corrupt_model_names_the_file(tmp_path) -> None:
     with pytest.raises(ModelError, match="not found"):
         CenterNetDetector(tmp_path / "none.onnx")
