@@ -116,6 +116,10 @@ class SelfCalConfig:
             first estimate with enough vehicles). Early solves can sit in the wrong branch
             of the f / tilt ambiguity with an uncertainty that does not show it.
         publish_stable_rel: relative spread (max / min − 1) allowed for that agreement.
+            8 %: on the real clip video03 the estimates on 13-16 vehicles still drift
+            5-6 % in height from one refinement to the next (5 % left two runs of three
+            uncalibrated at the end of its 28 s); the wrong-branch solves before them
+            jump 10-40 %.
         max_rmse_sigmas: a fit whose inlier reprojection RMSE exceeds this many noise
             levels is not trusted (the camera is re-bootstrapped at the next refinement).
         max_history: refinement summaries kept in ``history`` (the oldest are dropped).
@@ -155,7 +159,7 @@ class SelfCalConfig:
     publish_min_vehicles: int = 5
     publish_improvement: float = 0.1
     publish_stable: int = 3
-    publish_stable_rel: float = 0.05
+    publish_stable_rel: float = 0.08
     max_rmse_sigmas: float = 4.0
     max_history: int = 1000
     moved_window: int = 10

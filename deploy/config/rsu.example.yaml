@@ -148,7 +148,7 @@ tracking:
   # recommendation (centernet 0.15), else 0.1.
   low_threshold: null
   # Score a detection needs to start a track; null = the detector's recommendation
-  # (centernet 0.35), else high_threshold + 0.1.
+  # (centernet 0.45), else high_threshold + 0.1.
   new_track_threshold: null
   # A detection overlapping a box a confirmed track claimed in the same frame by this IoU
   # or more starts no track (a detector's second peak on a vehicle already tracked would

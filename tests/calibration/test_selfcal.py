@@ -258,18 +258,27 @@ def test_first_version_waits_for_estimates_that_agree() -> None:
     """The real clip video03: the first solves sat in the wrong branch of the f / tilt
     ambiguity (f 990 px, then 820) before settling near 480 px; published at once, their
     speeds were twice too high. The first version now waits for three consecutive
-    estimates within 5 % that rest on a growing number of observations."""
+    estimates within 8 % that rest on a growing number of observations."""
     clip = [(6, 993.0, 8.85), (7, 918.0, 9.07), (10, 817.0, 8.83), (12, 510.0, 8.53),
             (12, 490.0, 8.45), (13, 482.0, 8.46), (16, 475.0, 8.41)]
     versions = _published_versions(SelfCalibrator((320, 240)), clip)
-    assert versions == [0, 0, 0, 0, 0, 0, 1]
+    assert versions == [0, 0, 0, 0, 0, 1, 1]
+    strict = SelfCalibrator((320, 240), config=SelfCalConfig(publish_stable_rel=0.05))
+    assert _published_versions(strict, clip) == [0, 0, 0, 0, 0, 0, 1]
+    # two later runs of the clip, whose heights drift 5-6 % on 13-16 vehicles: at 5 %
+    # neither was published by the end of the clip
+    for late in ([(13, 444.0, 8.30), (16, 412.0, 8.09, 140), (16, 425.0, 7.87, 150)],
+                 [(13, 510.0, 8.81), (15, 498.0, 8.74), (16, 495.0, 8.34, 140)]):
+        assert _published_versions(SelfCalibrator((320, 240)), late)[-1] == 1
+        assert _published_versions(SelfCalibrator(
+            (320, 240), config=SelfCalConfig(publish_stable_rel=0.05)), late)[-1] == 0
     eager = SelfCalibrator((320, 240), config=SelfCalConfig(publish_stable=1))
     assert _published_versions(eager, clip)[0] == 1
     # agreeing estimates on nothing new (a refinement without observations) wait too...
     same = [(8, 500.0, 8.4)] * 4
     assert _published_versions(SelfCalibrator((320, 240)), same) == [0, 0, 0, 0]
-    # ...but more observations of the same vehicles count (another run of the clip)
-    more = [(16, 444.0, 8.3, 120), (16, 412.0, 8.1, 126), (16, 421.0, 8.1, 131),
+    # ...but more observations of the same vehicles count (a run like the clip's)
+    more = [(16, 464.0, 8.3, 120), (16, 412.0, 8.1, 126), (16, 421.0, 8.1, 131),
             (16, 425.0, 8.1, 137)]
     assert _published_versions(SelfCalibrator((320, 240)), more) == [0, 0, 0, 1]
 
