@@ -102,8 +102,9 @@ class KeypointConfig(BaseModel):
     occluded: Literal["drop_visible", "drop", "keep"] = Field(
         "drop_visible", description="Keypoints that fall inside the box of a nearer road "
         "user (its box bottom lower in the image), where a vehicle queued behind another "
-        "gets the nearer one's wheels and lights: drop_visible drops those the network "
-        "calls visible, drop all of them, keep none. Fixed true camera, 30 s of the "
+        "gets the nearer one's wheels and lights, or on the image edge the vehicle's box "
+        "is cut by: drop_visible drops those the network calls visible, drop drops all of "
+        "them, keep keeps them. Fixed true camera, 30 s of the "
         "simulated intersection: position 1.02 → 0.94 m on CenterNet boxes, 0.40 → 0.34 m "
         "on true boxes."
     )

@@ -75,8 +75,9 @@ keypoints:
   # focal-length bias on learned-detector boxes.
   refine_passes: 2
   # Keypoints inside the box of a nearer road user (a vehicle queued behind another gets
-  # the nearer one's wheels and lights): drop_visible = drop those the network calls
-  # visible, drop = drop all of them, keep = keep them.
+  # the nearer one's wheels and lights), or on the image edge the vehicle's box is cut by:
+  # drop_visible = drop those the network calls visible, drop = drop all of them,
+  # keep = keep them.
   occluded: drop_visible
   # Keypoint budget: at most this many vehicles per frame (longest-waiting first; the
   # others coast on their ground filter for the frame); null = all, every frame.

@@ -542,3 +542,55 @@ def test_a_box_short_of_the_border_by_a_few_percent_is_cut_and_its_edge_keypoint
     assert edge[0, :3].tolist() == [True, True, False] and not edge[0, 3:].any()
     assert not edge[1].any()
     assert edge[2, :2].tolist() == [True, False]
+
+
+class EdgeScene:
+    """One truck running out of the bottom of the frame, its box 8 px short of the border;
+    keypoint 0 on the frame's edge called visible (score 0.9), keypoint 1 there called
+    hidden (0.1), the rest inside the frame."""
+
+    name = "edge"
+    box = np.array([[800.0, 420.0, 1100.0, 712.0]])
+
+    def detect(self, image):
+        return Detections(self.box.copy(), np.full(1, 0.9), np.full(1, class_id("truck")))
+
+    def predict(self, image, boxes):
+        n = len(np.asarray(boxes).reshape(-1, 4))
+        xy = np.column_stack([np.linspace(820, 1080, 12), np.linspace(440, 640, 12)])
+        xy[0], xy[1] = [900, 716], [950, 717]
+        score = np.full((n, 12), 0.9, np.float32)
+        score[:, 1] = 0.1
+        return Keypoints(np.repeat(xy[None], n, 0).astype(np.float32), score, score > 0.5,
+                         np.full(n, VEHICLE_CLASSES.index("truck")), np.ones(n, np.float32),
+                         np.asarray(boxes, np.float32).reshape(-1, 4))
+
+
+@pytest.mark.parametrize(("occluded", "dropped"),
+                         [("keep", []), ("drop_visible", [0]), ("drop", [0, 1])])
+def test_keypoints_on_the_border_a_box_is_cut_by_are_dropped(occluded, dropped,
+                                                             monkeypatch) -> None:
+    import rsu.pipeline as pipeline_module
+    from calibration.camera import Camera
+
+    cam = Camera.from_pose(1000.0, 8.0, math.radians(18), cx=640, cy=360,
+                           image_size=(1280, 720))
+    seen = []
+    real = pipeline_module.localize
+
+    def spy(camera, kp, scores, *args, **kwargs):
+        seen.append(np.array(kp, copy=True))
+        return real(camera, kp, scores, *args, **kwargs)
+
+    monkeypatch.setattr(pipeline_module, "localize", spy)
+    cfg = validate_config({**fixed_camera(cam), "zenoh": {"enabled": False},
+                           "keypoints": {"occluded": occluded}}, "test")
+    scene = EdgeScene()
+    pipe = EdgePipeline(cfg, image_size=(1280, 720), detector=scene, keypoints=scene)
+    img = np.zeros((720, 1280, 3), np.uint8)
+    for k in range(3):
+        pipe.process(Frame(img, TS0 + k / 25.0, k))
+    pipe.close()
+    assert seen
+    gone = np.flatnonzero(np.isnan(seen[-1][0, :, 0])).tolist()
+    assert gone == dropped
