@@ -15,12 +15,15 @@ then mapped to the truth id it matched most often. Figures:
   --score-after``: the figures once the self-calibration has had that long);
 * conflicts: a true conflict (minimum TTC < ``ttc_s``, or PET < ``pet_s``) is a target when
   it was observable: in some scored frame within ``window_s`` of its time both road users
-  were in the camera's view (a truth box) and — for TTC — their true TTC in that frame was
-  below ``ttc_s``. A conflict before the first frame or after the last, with a user the
+  were in the camera's view (a truth box) and not hidden (a vehicle with at least one of
+  its keypoints visible: one standing wholly behind a bus or a truck is in the frame but
+  not in sight) and — for TTC — their true TTC in that frame was below ``ttc_s``. A
+  conflict before the first frame or after the last, with a user the
   camera did not see while it mattered, cannot be warned about by any camera; nor can a
   pedestrian–pedestrian one, which the safety stage by design does not assess (its
   warnings are vehicle–vehicle ``ttc``/``pet`` and vehicle–pedestrian ``pedestrian``).
-  Unobservable conflicts are counted apart. A target counts as found when a pair
+  Unobservable conflicts are counted apart (``hidden_conflicts``: those of them that
+  were in the frame but hidden whenever they mattered). A target counts as found when a pair
   warning (ttc, pedestrian or pet: the engine reports a pair once, TTC taking precedence)
   named the same pair within ``window_s`` of its time. Precision: warned pairs whose
   true minimum TTC is below ``ttc_s + margin_s`` (or PET below ``pet_s + margin_s``) over
@@ -49,6 +52,13 @@ from rsu.pipeline import FrameResult
 from rsu.sim.truth import PEDESTRIAN_EXTENT_M, ttc_series
 
 _MIN_IOU = 0.3
+
+
+def _in_sight(u: Any) -> bool:
+    """A road user in the frame that the camera can see: a vehicle with at least one
+    keypoint visible (visibility 2), any pedestrian (the simulator gives no keypoints)."""
+    vis = getattr(u, "visibility", None)
+    return vis is None or bool(np.any(np.asarray(vis) == 2))
 
 
 def _true_ttc(a: Any, b: Any) -> float:
@@ -102,6 +112,8 @@ class Scorer:
     )
     #: conflict keys (kind, sorted ids) seen observable so far (see the module docstring)
     observable: set[tuple[str, tuple[int, int]]] = field(default_factory=set)
+    #: conflict keys that were in the frame while they mattered but with a road user hidden
+    hidden: set[tuple[str, tuple[int, int]]] = field(default_factory=set)
     pedestrians: set[int] = field(default_factory=set)
     first_seen: dict[int, float] = field(default_factory=dict)
     t0: float | None = None
@@ -187,7 +199,10 @@ class Scorer:
             if ua is None or ub is None:
                 continue
             if c.kind != "ttc" or _true_ttc(ua, ub) < self.ttc_s:
-                self.observable.add(key)
+                if _in_sight(ua) and _in_sight(ub):
+                    self.observable.add(key)
+                else:
+                    self.hidden.add(key)
 
     def conflict_scores(self) -> dict[str, Any]:
         """Recall over observable true conflicts and precision over warned pairs."""
@@ -225,6 +240,8 @@ class Scorer:
         return {
             "true_conflicts": len(targets),
             "unobservable_conflicts": len(all_targets) - len(targets),
+            "hidden_conflicts": sum(1 for k in all_targets
+                                    if k in self.hidden and k not in self.observable),
             "found": found,
             "recall": found / len(targets) if targets else None,
             "warned_pairs": n_warned,

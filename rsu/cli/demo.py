@@ -65,7 +65,8 @@ def run(args: argparse.Namespace) -> int:
                                            f"users tracked)"),
         ("conflicts TTC<3s found", f"{c['found']} of {c['true_conflicts']} "
                                    f"(recall {_fmt(c['recall'])}, precision "
-                                   f"{_fmt(c['precision'])})"),
+                                   f"{_fmt(c['precision'])}; {c['hidden_conflicts']} "
+                                   f"with a hidden road user not counted)"),
         ("objects sent / received", f"{s['objects_sent']} / {s['objects_received']}"),
         ("warnings sent / received", f"{s['warnings_sent']} / {s['warnings_received']}"),
         ("archive files", str(len(s["archive_files"]))),

@@ -81,6 +81,24 @@ def test_targets_are_the_observable_conflicts() -> None:
     assert c["precision"] == pytest.approx(0.5)
 
 
+def test_a_conflict_with_a_hidden_vehicle_is_not_a_target() -> None:
+    """Car 2 stands wholly behind a bus (every keypoint occluded, visibility 1) until t = 6;
+    the (1, 2) conflict at 2 s has passed its window (3 s) by then: unobservable, counted as
+    hidden. Seen from t = 6 on, a second conflict of the pair at 8 s is a target."""
+    for late in (False, True):
+        conflicts = [conflict(1, 2, 2.0, 2.0)] + ([conflict(1, 2, 2.0, 8.0)] if late else [])
+        s = Scorer(None, conflicts=conflicts, window_s=3.0)  # type: ignore[arg-type]
+        for t in range(11):
+            f = frame(float(t), [1, 2], {11: 1, 12: 2})
+            for u in f.frame.truth.users:
+                u.visibility = np.full(12, 1 if (u.id == 2 and t < 6) else 2, np.int8)
+            s.add(f)  # type: ignore[arg-type]
+        c = s.conflict_scores()
+        got = (c["true_conflicts"], c["unobservable_conflicts"], c["hidden_conflicts"])
+        # the pair's two conflicts are one key: observable by the later one
+        assert got == ((1, 0, 0) if late else (0, 1, 1))
+
+
 def test_found_only_within_window() -> None:
     s = Scorer(None, conflicts=[conflict(1, 2, 2.0, 5.0)], window_s=3.0)  # type: ignore[arg-type]
     for t in range(11):
