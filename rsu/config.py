@@ -201,6 +201,11 @@ class TrackingConfig(BaseModel):
         "claimed in the same frame by this IoU or more starts no track: a detector's second "
         "peak on a vehicle already tracked would become a duplicate (None: off).",
     )
+    lost_max_area_ratio: float | None = Field(
+        2.0, gt=1, le=100, description="A lost track is taken up again only by a detection "
+        "whose box area is within this factor of its predicted box: a bus's lost track, "
+        "left where the bus stood, would otherwise take the car queued behind (None: off).",
+    )
     still_px: float | None = Field(
         2.0, ge=0, le=50, description="A track whose box bottom-centre (stabilised image "
         "pixels) stayed within this over still_window_s stands still: its ground filter "

@@ -413,7 +413,8 @@ class EdgePipeline:
                                          dark_threshold=c.preprocess.dark_luminance)
         self.stabilizer = Stabilizer() if c.preprocess.stabilize else None
         self.tracker = ByteTracker(**_track_thresholds(detector, c.tracking),
-                                   new_track_max_iou=c.tracking.new_track_max_iou)
+                                   new_track_max_iou=c.tracking.new_track_max_iou,
+                                   lost_max_area_ratio=c.tracking.lost_max_area_ratio)
         self.tracks: dict[int, TrackInfo] = {}
         self.templates = (
             load_templates(c.calibration.template) if c.calibration.template else TEMPLATES

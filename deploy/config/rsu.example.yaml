@@ -155,6 +155,10 @@ tracking:
   # or more starts no track (a detector's second peak on a vehicle already tracked would
   # become a duplicate); null = off.
   new_track_max_iou: 0.3
+  # A lost track is taken up again only by a detection whose box area is within this
+  # factor of its predicted box (a bus's lost track, left where the bus stood, would take
+  # the car queued behind); null = off.
+  lost_max_area_ratio: 2.0
   # A track whose box bottom-centre stayed within still_px (stabilised image pixels) for
   # still_window_s stands still: its ground filter is told its velocity is zero, so the
   # jitter of its ground fixes makes no speed (and a queue of stopped cars no conflicts).

@@ -23,7 +23,11 @@ Algorithm per frame:
    become a duplicate track that steals the vehicle's detection every other frame. A
    track is confirmed on its second consecutive hit.
 5. Unmatched confirmed tracks become *lost* and keep predicting for ``max_lost_frames``
-   frames, so a vehicle reappearing after an occlusion gets its old id back.
+   frames, so a vehicle reappearing after an occlusion gets its old id back — but only a
+   detection whose box area is within ``lost_max_area_ratio`` of the lost track's
+   predicted box can be that vehicle: when a bus pulls away from a queue, the detector
+   loses it for a moment and its lost track, left where it stood, would otherwise take
+   the car behind (a 12 m "bus" in the car's place, and the car's id on the bus).
 
 The output is the input :class:`Detections` rows claimed by confirmed tracks, with
 ``tracker_id`` set (boxes are the detector's, not the filter's).
@@ -165,6 +169,8 @@ class ByteTracker:
         fuse_score: multiply IoU by detection confidence in stage one (ByteTrack default).
         new_track_max_iou: an unmatched detection overlapping a box claimed by a confirmed
             track this frame by this IoU or more starts no track (None: no such rule).
+        lost_max_area_ratio: a lost track matches only detections whose box area is
+            within this factor (either way) of its predicted box (None: any size).
     """
 
     def __init__(
@@ -178,6 +184,7 @@ class ByteTracker:
         max_lost_frames: int = 30,
         fuse_score: bool = True,
         new_track_max_iou: float | None = None,
+        lost_max_area_ratio: float | None = None,
     ) -> None:
         if not 0.0 <= low_threshold <= high_threshold <= 1.0:
             raise ConfigError(
@@ -192,6 +199,9 @@ class ByteTracker:
         if new_track_max_iou is not None and not 0.0 < new_track_max_iou <= 1.0:
             raise ConfigError(f"new_track_max_iou must be in (0, 1] or None, got "
                               f"{new_track_max_iou}")
+        if lost_max_area_ratio is not None and not lost_max_area_ratio > 1.0:
+            raise ConfigError(f"lost_max_area_ratio must be > 1 or None, got "
+                              f"{lost_max_area_ratio}")
         self.high_threshold = float(high_threshold)
         self.low_threshold = float(low_threshold)
         self.new_track_threshold = float(
@@ -202,6 +212,7 @@ class ByteTracker:
         self.max_lost_frames = int(max_lost_frames)
         self.fuse_score = bool(fuse_score)
         self.new_track_max_iou = new_track_max_iou
+        self.lost_max_area_ratio = lost_max_area_ratio
         self.kf = BoxKalman()
         self.frame_id = 0
         self._next_id = 1
@@ -227,9 +238,17 @@ class ByteTracker:
     ) -> np.ndarray:
         if not tracks or not len(boxes):
             return np.ones((len(tracks), len(boxes)))
-        iou = box_iou(np.array([t.xyxy for t in tracks]), boxes)
+        track_boxes = np.array([t.xyxy for t in tracks])
+        iou = box_iou(track_boxes, boxes)
         if scores is not None:
             iou = iou * scores[None, :]
+        r = self.lost_max_area_ratio
+        lost = np.array([t.state is TrackState.LOST for t in tracks])
+        if r is not None and lost.any():
+            def area(b: np.ndarray) -> np.ndarray:
+                return np.prod(np.maximum(b[:, 2:] - b[:, :2], 1e-6), axis=1)
+            ratio = area(track_boxes)[:, None] / area(boxes)[None, :]
+            iou[lost[:, None] & ((ratio > r) | (ratio < 1.0 / r))] = 0.0
         return 1.0 - iou
 
     def _apply(

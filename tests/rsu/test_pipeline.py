@@ -408,6 +408,41 @@ class GhostDetector:
                           np.full(len(boxes), class_id("car")))
 
 
+class BusLeavesDetector:
+    """A stopped bus for 10 frames, nothing for 3, then a car standing inside the bus's
+    old box (see tests/rsu/track/test_bytetrack.py::_bus_leaves)."""
+
+    def __init__(self) -> None:
+        self.k = 0
+
+    def detect(self, image):
+        self.k += 1
+        if self.k <= 10:
+            return Detections(np.array([[100.0, 200.0, 340.0, 260.0]]), [0.9],
+                              [class_id("bus")])
+        if self.k <= 13:
+            return Detections.empty()
+        return Detections(np.array([[180.0, 225.0, 300.0, 259.0]]), [0.9], [class_id("car")])
+
+
+@pytest.mark.parametrize("ratio", [None, 2.0])
+def test_a_lost_bus_track_does_not_take_the_car_behind(ratio) -> None:
+    from calibration.camera import Camera
+
+    cam = Camera.from_pose(800.0, 8.0, math.radians(8), cx=320, cy=240, image_size=(640, 480))
+    cfg = validate_config({
+        **fixed_camera(cam), "zenoh": {"enabled": False}, "keypoints": {"enabled": False},
+        "tracking": {"lost_max_area_ratio": ratio}}, "test")
+    assert validate_config({}, "test").tracking.lost_max_area_ratio == 2.0  # the default
+    pipe = EdgePipeline(cfg, image_size=(640, 480), detector=BusLeavesDetector())
+    img = np.zeros((480, 640, 3), np.uint8)
+    ids = [[int(o.id) for o in pipe.process(Frame(img, TS0 + k / 25.0, k)).objects.objects]
+           for k in range(20)]
+    bus, car = ids[9], ids[-1]
+    assert len(bus) == 1 and len(car) == 1
+    assert (car == bus) == (ratio is None)
+
+
 @pytest.mark.parametrize("max_iou", [None, 0.3])
 def test_a_second_box_on_a_tracked_car_is_no_second_road_user(max_iou) -> None:
     from calibration.camera import Camera

@@ -172,7 +172,39 @@ def test_second_peak_on_a_tracked_vehicle_starts_no_track():
     assert counts[:6] == [1] * 6 and counts[7:] == [2] * (len(counts) - 7)
 
 
+def _bus_leaves(tracker: ByteTracker) -> tuple[int, list[int]]:
+    """A stopped bus (240x60 px) for 10 frames, then no detection for 3 frames (it pulls
+    away and the detector loses it), then a car (90x30 px) standing where the bus's box
+    was. The bus's id and the ids the car gets."""
+    bus = Detections(np.array([[100, 100, 340, 160]], np.float32), [0.9], [4])
+    car = Detections(np.array([[200, 128, 290, 158]], np.float32), [0.9], [0])
+    bus_id = [tracker.update(bus).tracker_id.tolist() for _ in range(10)][-1][0]
+    for _ in range(3):
+        tracker.update(Detections.empty())
+    return bus_id, [tid for _ in range(5) for tid in tracker.update(car).tracker_id.tolist()]
+
+
+def test_a_lost_track_is_not_taken_up_by_a_much_smaller_box():
+    # the car's box lies inside the bus's: IoU 0.19, area ratio 5.3. Fused with the score
+    # (0.17) that is below the default match_iou (0.2); at 0.1 the lost bus track takes the
+    # car (in the demo the bus's last boxes had shrunk towards the queue behind it first)
+    bus_id, ids = _bus_leaves(ByteTracker(match_iou=0.1))
+    assert set(ids) == {bus_id}  # the car carries the bus's id: the hijack
+    bus_id, ids = _bus_leaves(ByteTracker(match_iou=0.1, lost_max_area_ratio=2.0))
+    assert bus_id not in ids and len(set(ids)) == 1  # a track of its own
+    # a vehicle reappearing after an occlusion with a similar box keeps its id
+    tracker = ByteTracker(lost_max_area_ratio=2.0)
+    box = np.array([[100, 100, 140, 130]], np.float32)
+    first = [tracker.update(Detections(box, [0.9], [0])).tracker_id.tolist() for _ in range(5)]
+    for _ in range(3):
+        tracker.update(Detections.empty())
+    again = tracker.update(Detections(box * np.float32(1.1), [0.9], [0])).tracker_id.tolist()
+    assert again == first[-1]
+
+
 def test_config_errors():
+    with pytest.raises(ConfigError, match="lost_max_area_ratio"):
+        ByteTracker(lost_max_area_ratio=1.0)
     with pytest.raises(ConfigError, match="new_track_max_iou"):
         ByteTracker(new_track_max_iou=0.0)
     with pytest.raises(ConfigError, match="low_threshold"):
