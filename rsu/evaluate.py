@@ -15,9 +15,10 @@ then mapped to the truth id it matched most often. Figures:
   --score-after``: the figures once the self-calibration has had that long);
 * conflicts: a true conflict (minimum TTC < ``ttc_s``, or PET < ``pet_s``) is a target when
   it was observable: in some scored frame within ``window_s`` of its time both road users
-  were in the camera's view (a truth box) and not hidden (a vehicle with at least one of
-  its keypoints visible: one standing wholly behind a bus or a truck is in the frame but
-  not in sight) and — for TTC — their true TTC in that frame was below ``ttc_s``. A
+  were in the camera's view (a truth box) and in sight (a vehicle with at least one of
+  its keypoints visible: one standing wholly behind a bus or a truck, or a sliver of one
+  at the border, is in the frame but not in sight) and — for TTC — their true TTC in that
+  frame was below ``ttc_s``. A
   conflict before the first frame or after the last, with a user the
   camera did not see while it mattered, cannot be warned about by any camera; nor can a
   pedestrian–pedestrian one, which the safety stage by design does not assess (its
