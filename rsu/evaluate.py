@@ -18,15 +18,14 @@ then mapped to the truth id it matched most often. Figures:
   were in the camera's view (a truth box) and in sight (a vehicle with at least one of
   its keypoints visible: one standing wholly behind a bus or a truck, or a sliver of one
   at the border, is in the frame but not in sight) and — for TTC — their true TTC in that
-  frame was below ``ttc_s``. A
-  conflict before the first frame or after the last, with a user the
-  camera did not see while it mattered, cannot be warned about by any camera; nor can a
-  pedestrian–pedestrian one, which the safety stage by design does not assess (its
+  frame was below ``ttc_s``. A conflict before the first frame or after the last, with a
+  user the camera did not see while it mattered, cannot be warned about by any camera; nor
+  can a pedestrian–pedestrian one, which the safety stage by design does not assess (its
   warnings are vehicle–vehicle ``ttc``/``pet`` and vehicle–pedestrian ``pedestrian``).
   Unobservable conflicts are counted apart (``hidden_conflicts``: those of them that
-  were in the frame but hidden whenever they mattered). A target counts as found when a pair
-  warning (ttc, pedestrian or pet: the engine reports a pair once, TTC taking precedence)
-  named the same pair within ``window_s`` of its time. Precision: warned pairs whose
+  were in the frame but never in sight while they mattered). A target counts as found
+  when a pair warning (ttc, pedestrian or pet: the engine reports a pair once, TTC taking
+  precedence) named the same pair within ``window_s`` of its time. Precision: warned pairs whose
   true minimum TTC is below ``ttc_s + margin_s`` (or PET below ``pet_s + margin_s``) over
   all warned pairs (of any kind).
 
