@@ -243,8 +243,8 @@ class ByteTracker:
         if scores is not None:
             iou = iou * scores[None, :]
         r = self.lost_max_area_ratio
-        lost = np.array([t.state is TrackState.LOST for t in tracks])
-        if r is not None and lost.any():
+        lost = np.array([t.state is TrackState.LOST for t in tracks]) if r is not None else None
+        if lost is not None and lost.any():
             def area(b: np.ndarray) -> np.ndarray:
                 return np.prod(np.maximum(b[:, 2:] - b[:, :2], 1e-6), axis=1)
             ratio = area(track_boxes)[:, None] / area(boxes)[None, :]

@@ -425,19 +425,28 @@ class BusLeavesDetector:
         return Detections(np.array([[180.0, 225.0, 300.0, 259.0]]), [0.9], [class_id("car")])
 
 
-@pytest.mark.parametrize("ratio", [None, 2.0])
-def test_a_lost_bus_track_does_not_take_the_car_behind(ratio) -> None:
+def _track_ids_per_frame(tracking: dict, detector, frames: int) -> list[list[int]]:
+    """Object ids per frame of a boxes-only pipeline (fixed 640×480 camera, no keypoints)
+    with the ``tracking`` config section, on ``detector``'s boxes over a black image."""
     from calibration.camera import Camera
 
     cam = Camera.from_pose(800.0, 8.0, math.radians(8), cx=320, cy=240, image_size=(640, 480))
     cfg = validate_config({
         **fixed_camera(cam), "zenoh": {"enabled": False}, "keypoints": {"enabled": False},
-        "tracking": {"lost_max_area_ratio": ratio}}, "test")
-    assert validate_config({}, "test").tracking.lost_max_area_ratio == 2.0  # the default
-    pipe = EdgePipeline(cfg, image_size=(640, 480), detector=BusLeavesDetector())
+        "tracking": tracking}, "test")
+    pipe = EdgePipeline(cfg, image_size=(640, 480), detector=detector)
     img = np.zeros((480, 640, 3), np.uint8)
-    ids = [[int(o.id) for o in pipe.process(Frame(img, TS0 + k / 25.0, k)).objects.objects]
-           for k in range(20)]
+    try:
+        return [[int(o.id) for o in pipe.process(Frame(img, TS0 + k / 25.0, k)).objects.objects]
+                for k in range(frames)]
+    finally:
+        pipe.close()
+
+
+@pytest.mark.parametrize("ratio", [None, 2.0])
+def test_a_lost_bus_track_does_not_take_the_car_behind(ratio) -> None:
+    assert validate_config({}, "test").tracking.lost_max_area_ratio == 2.0  # the default
+    ids = _track_ids_per_frame({"lost_max_area_ratio": ratio}, BusLeavesDetector(), 20)
     bus, car = ids[9], ids[-1]
     assert len(bus) == 1 and len(car) == 1
     assert (car == bus) == (ratio is None)
@@ -445,20 +454,10 @@ def test_a_lost_bus_track_does_not_take_the_car_behind(ratio) -> None:
 
 @pytest.mark.parametrize("max_iou", [None, 0.3])
 def test_a_second_box_on_a_tracked_car_is_no_second_road_user(max_iou) -> None:
-    from calibration.camera import Camera
-
-    cam = Camera.from_pose(800.0, 8.0, math.radians(8), cx=320, cy=240, image_size=(640, 480))
-    cfg = validate_config({
-        **fixed_camera(cam), "zenoh": {"enabled": False}, "keypoints": {"enabled": False},
-        "tracking": {"new_track_max_iou": max_iou}}, "test")
     assert validate_config({}, "test").tracking.new_track_max_iou == 0.3  # the default
-    pipe = EdgePipeline(cfg, image_size=(640, 480), detector=GhostDetector())
-    img = np.zeros((480, 640, 3), np.uint8)
-    ids = set()
-    for k in range(40):
-        ids.update(int(o.id) for o in pipe.process(Frame(img, TS0 + k / 25.0, k)).objects.objects)
+    ids = {i for row in _track_ids_per_frame({"new_track_max_iou": max_iou}, GhostDetector(), 40)
+           for i in row}
     assert len(ids) == (2 if max_iou is None else 1)
-    pipe.close()
 
 
 @pytest.mark.parametrize("still_px", [None, 4.0])
