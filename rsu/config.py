@@ -211,6 +211,14 @@ class TrackingConfig(BaseModel):
         "pixels) stayed within this over still_window_s stands still: its ground filter "
         "gets a zero-velocity update, so position jitter makes no speed (None: off).",
     )
+    filter_reset_s: float | None = Field(
+        0.5, ge=0, le=10, description="A ground filter whose fixes have all lain outside "
+        "its innovation gate for this long starts again at the latest fix: a track that "
+        "took over another road user (a passing car's track taking a stopped one) would "
+        "otherwise only creep towards the fixes, metres off for seconds. Fixed true "
+        "camera, 10-40 s of the demo's traffic: position 1.21 → 0.98 m on CenterNet boxes "
+        "(None: off).",
+    )
     still_window_s: float = Field(
         1.0, gt=0, le=10, description="Window of the standing-still test, s.",
     )

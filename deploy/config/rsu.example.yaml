@@ -166,6 +166,10 @@ tracking:
   still_px: 2.0
   # Length of that test's window, s.
   still_window_s: 1.0
+  # A ground filter whose fixes have all been outside its innovation gate for this long
+  # starts again at the latest fix (a track that took over another road user would only
+  # creep towards it, metres off for seconds); null = off.
+  filter_reset_s: 0.5
 
 safety:
   # How far ahead road users are extrapolated, s (at least the longest TTC threshold).

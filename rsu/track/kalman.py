@@ -114,6 +114,7 @@ class GroundKalman:
         init_speed_std: float = 15.0,
         init_accel_std: float = 3.0,
         gate: float | None = None,
+        reset_after_s: float | None = None,
     ) -> None:
         if model not in ("cv", "ca"):
             raise ConfigError(f"motion model must be 'cv' or 'ca', got {model!r}")
@@ -125,6 +126,13 @@ class GroundKalman:
         if gate is not None and not gate > 0:
             raise ConfigError(f"gate must be > 0 (or None), got {gate}")
         self.gate = None if gate is None else float(gate)
+        if reset_after_s is not None and not reset_after_s >= 0:
+            raise ConfigError(f"reset_after_s must be >= 0 (or None), got {reset_after_s}")
+        self.reset_after_s = None if reset_after_s is None else float(reset_after_s)
+        #: time of the first of the current run of gated updates (None: the last passed)
+        self._gated_since: float | None = None
+        #: number of times a run of gated updates re-started the filter at the measurement
+        self.n_resets = 0
         #: number of updates whose measurement the gate down-weighted
         self.n_gated = 0
         self.model: MotionModel = model
@@ -208,17 +216,43 @@ class GroundKalman:
         if self.gate is not None:
             d = math.sqrt(max(float(nu @ s_inv @ nu), 0.0))
             if d > self.gate:
+                if self._gated_since is None:
+                    self._gated_since = float(t)
+                elif (self.reset_after_s is not None
+                      and float(t) - self._gated_since >= self.reset_after_s):
+                    return self._restart(float(t), z, r, x)
                 r = r * (d / self.gate)
                 s = p[:2, :2] + r
                 det = s[0, 0] * s[1, 1] - s[0, 1] * s[1, 0]
                 s_inv = np.array([[s[1, 1], -s[0, 1]], [-s[1, 0], s[0, 0]]]) / det
                 self.n_gated += 1
+            else:
+                self._gated_since = None
         k = p[:, :2] @ s_inv  # P Hᵀ S⁻¹
         x = x + k @ nu
         # Joseph form: stays symmetric positive-definite over thousands of updates
         ikh = self._eye - k @ h
         p = ikh @ p @ ikh.T + k @ r @ k.T
         self.x, self.P, self.t = x, p, float(t)
+        self.n_updates += 1
+        return self.state()
+
+    def _restart(self, t: float, z: np.ndarray, r: np.ndarray, x: np.ndarray) -> GroundState:
+        """Start again at measurement ``z``: the fixes have disagreed with the prediction
+        for ``reset_after_s``, so the state is wrong (a track that took over another road
+        user, a filter left behind by a manoeuvre), and the gate would only let it creep
+        towards the fixes. The velocity is kept as a guess, with its prior σ."""
+        x = x.copy()
+        x[:2] = z
+        if self.n == 6:
+            x[4:] = 0.0
+        var = [r[0, 0], r[1, 1]] + [self.init_speed_std**2] * 2
+        if self.n == 6:
+            var += [self.init_accel_std**2] * 2
+        self.x, self.P, self.t = x, np.diag(var), t
+        self.P[0, 1] = self.P[1, 0] = r[0, 1]
+        self._gated_since = None
+        self.n_resets += 1
         self.n_updates += 1
         return self.state()
 

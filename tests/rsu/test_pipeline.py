@@ -19,6 +19,7 @@ from keypoints.result import Keypoints
 from rsu.config import validate_config
 from rsu.detections import Detections, box_iou, class_id
 from rsu.evaluate import Scorer, scene_xy
+from rsu.localize import box_ground_points
 from rsu.pipeline import EdgePipeline
 from rsu.sources import Frame
 
@@ -450,6 +451,51 @@ def test_a_lost_bus_track_does_not_take_the_car_behind(ratio) -> None:
     bus, car = ids[9], ids[-1]
     assert len(bus) == 1 and len(car) == 1
     assert (car == bus) == (ratio is None)
+
+
+class StepDetector:
+    """A car standing at one place for 50 frames, then its box 12 px lower (the track now
+    holds the car queued in front of it: 6.7 m nearer on the ground)."""
+
+    name = "step"
+
+    def __init__(self) -> None:
+        self.k = 0
+
+    def detect(self, image):
+        self.k += 1
+        y = 200.0 if self.k <= 50 else 212.0
+        return Detections(np.array([[300.0, y, 360.0, y + 30.0]]), [0.9], [class_id("car")])
+
+
+@pytest.mark.parametrize("reset_s", [None, 0.5])
+def test_a_ground_filter_sure_of_the_wrong_place_starts_again(reset_s) -> None:
+    from calibration.camera import Camera
+
+    assert validate_config({}, "test").tracking.filter_reset_s == 0.5  # the default
+    cam = Camera.from_pose(800.0, 8.0, math.radians(8), cx=320, cy=240, image_size=(640, 480))
+    cfg = validate_config({
+        **fixed_camera(cam), "zenoh": {"enabled": False}, "keypoints": {"enabled": False},
+        "tracking": {"filter_reset_s": reset_s}}, "test")
+    pipe = EdgePipeline(cfg, image_size=(640, 480), detector=StepDetector())
+    img = np.zeros((480, 640, 3), np.uint8)
+    try:
+        objs = [pipe.process(Frame(img, TS0 + k / 25.0, k)).objects.objects for k in range(100)]
+    finally:
+        pipe.close()
+    before, after = objs[49][0], objs[-1][0]  # 2 s after the step
+    assert before.id == after.id
+    # where the localisation puts the car on the lower box (its offset from the box's
+    # bottom-centre ray is the same at both places, to a centimetre)
+    ray = box_ground_points(cam, np.array([[300.0, 200.0, 360.0, 230.0],
+                                           [300.0, 212.0, 360.0, 242.0]]))
+    want = np.array([before.x_m, before.y_m]) + ray[1] - ray[0]
+    assert math.hypot(before.x_m - want[0], before.y_m - want[1]) > 5.0
+    off = math.hypot(after.x_m - want[0], after.y_m - want[1])
+    if reset_s is None:
+        assert off > 3.0, off  # the gate lets it creep: 3.8 m off after 2 s
+    else:
+        assert off < 0.3, off
 
 
 @pytest.mark.parametrize("max_iou", [None, 0.3])

@@ -166,6 +166,41 @@ def test_innovation_gate_damps_an_outlier_and_follows_a_real_jump():
 
 
 @pytest.mark.parametrize("model", ["cv", "ca"])
+def test_a_filter_whose_fixes_stay_outside_the_gate_starts_again_at_them(model) -> None:
+    """A track that took over another road user: its filter is sure of a car standing
+    still (fixes σ 0.2 m, zero-velocity updates), while the fixes now put the car it holds
+    4 m away. The gate alone lets it creep (3 m off after 2.4 s); with ``reset_after_s``
+    0.5 it starts again at the fixes and is within 0.3 m of them from 0.6 s on. An
+    isolated outlier still only nudges a settled filter."""
+    def run(reset: float | None) -> tuple[GroundKalman, list[float]]:
+        rng = np.random.default_rng(3)
+        kf = GroundKalman(model, gate=3.0, reset_after_s=reset)
+        t = 0.0
+        for k in range(100):  # the old vehicle, standing at the origin
+            t = k / FPS
+            kf.update(t, rng.normal(0, 0.2, 2), 0.2)
+            kf.hold_still()
+        errs = []
+        for _ in range(60):  # the one the track holds now, 4 m behind
+            t += 1 / FPS
+            kf.update(t, np.array([-4.0, 0.0]) + rng.normal(0, 0.2, 2), 0.2)
+            s = kf.hold_still()
+            errs.append(math.hypot(s.x + 4.0, s.y))
+        return kf, errs
+
+    creep, errs_creep = run(None)
+    reset, errs_reset = run(0.5)
+    assert creep.n_resets == 0 and errs_creep[-1] > 2.5, errs_creep[-1]
+    assert reset.n_resets == 1
+    assert max(errs_reset[int(0.6 * FPS):]) < 0.3, errs_reset
+    t, s = reset.t, reset.state()
+    out = reset.update(t + 1 / FPS, [s.x + 5.0, s.y], 0.2)
+    assert reset.n_resets == 1 and abs(out.x - s.x) < 1.0
+    with pytest.raises(ConfigError, match="reset_after_s"):
+        GroundKalman(gate=3.0, reset_after_s=-1.0)
+
+
+@pytest.mark.parametrize("model", ["cv", "ca"])
 def test_hold_still_removes_the_speed_that_position_jitter_makes(model) -> None:
     """A parked car fixed with 0.8 m of jitter (a far vehicle's template fits): position
     updates alone leave a spurious speed; with the zero-velocity update the speed is near
