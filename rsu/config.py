@@ -183,6 +183,11 @@ class TrackingConfig(BaseModel):
     ground_model: Literal["cv", "ca", "baseline"] = Field(
         "ca", description="Ground filter: constant velocity, constant acceleration, seed-003."
     )
+    process_noise: float | None = Field(
+        None, gt=0, le=100, description="Process noise spectral density of the ground "
+        "filter: white-noise jerk (ca, m²/s⁵) or acceleration (cv, m²/s³); None: the "
+        "filter's default (ca 1.0, cv 2.0).",
+    )
     max_age_s: float = Field(1.0, gt=0, le=30, description="Drop a lost track after this, s.")
     high_threshold: float | None = Field(
         None, ge=0, le=1, description="ByteTrack first-stage detection score (None: the "

@@ -736,8 +736,9 @@ class EdgePipeline:
                                 self.config.tracking.ground_model)
             # Kalman filters gate their innovations: one bad template fit must not throw
             # a track's position, speed and heading
-            opts = ({"gate": _FILTER_GATE,
-                     "reset_after_s": self.config.tracking.filter_reset_s}
+            tcfg = self.config.tracking
+            opts = ({"gate": _FILTER_GATE, "reset_after_s": tcfg.filter_reset_s,
+                     "q": tcfg.process_noise}
                     if name.startswith("kalman") else {})
             info = TrackInfo(create_motion_filter(name, **opts), first_t=t, last_t=t)
             self.tracks[tid] = info

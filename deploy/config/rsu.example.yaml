@@ -140,6 +140,9 @@ tracking:
   # Ground-plane filter: cv (constant velocity), ca (constant acceleration) or baseline
   # (seed-003: every 5th frame, moving average of 3).
   ground_model: ca
+  # Its process noise: white-noise jerk (ca, m²/s⁵) or acceleration (cv, m²/s³);
+  # null = the filter's default (ca 1.0, cv 2.0).
+  process_noise: null
   # Drop a track not seen for this long, s.
   max_age_s: 1.0
   # ByteTrack first-stage detection score; null = the detector's recommendation

@@ -18,6 +18,7 @@ from calibration.templates import VEHICLE_CLASSES
 from keypoints.result import Keypoints
 from rsu.config import validate_config
 from rsu.detections import Detections, box_iou, class_id
+from rsu.errors import ConfigError
 from rsu.evaluate import Scorer, scene_xy
 from rsu.localize import box_ground_points
 from rsu.pipeline import EdgePipeline
@@ -496,6 +497,27 @@ def test_a_ground_filter_sure_of_the_wrong_place_starts_again(reset_s) -> None:
         assert off > 3.0, off  # the gate lets it creep: 3.8 m off after 2 s
     else:
         assert off < 0.3, off
+
+
+@pytest.mark.parametrize(("model", "q", "want"), [("ca", None, 1.0), ("ca", 0.3, 0.3),
+                                                   ("cv", None, 2.0)])
+def test_the_ground_filter_takes_its_model_and_noise_from_the_config(model, q, want) -> None:
+    from calibration.camera import Camera
+
+    cam = Camera.from_pose(800.0, 8.0, math.radians(8), cx=320, cy=240, image_size=(640, 480))
+    cfg = validate_config({
+        **fixed_camera(cam), "zenoh": {"enabled": False}, "keypoints": {"enabled": False},
+        "tracking": {"ground_model": model, "process_noise": q}}, "test")
+    pipe = EdgePipeline(cfg, image_size=(640, 480), detector=StepDetector())
+    try:
+        pipe.process(Frame(np.zeros((480, 640, 3), np.uint8), TS0, 0))
+        (info,) = pipe.tracks.values()
+    finally:
+        pipe.close()
+    assert (info.motion.model, info.motion.q) == (model, want)
+    assert info.motion.reset_after_s == 0.5 and info.motion.gate == 3.0
+    with pytest.raises(ConfigError, match="process_noise"):
+        validate_config({"tracking": {"process_noise": 0}}, "test")
 
 
 @pytest.mark.parametrize("max_iou", [None, 0.3])
