@@ -180,13 +180,18 @@ class GeoConfig(BaseModel):
 
 class TrackingConfig(BaseModel):
     model_config = _STRICT
-    ground_model: Literal["cv", "ca", "baseline"] = Field(
-        "ca", description="Ground filter: constant velocity, constant acceleration, seed-003."
+    ground_model: Literal["cv", "ca", "imm", "baseline"] = Field(
+        "ca", description="Ground filter: constant velocity, constant acceleration, the "
+        "two mixed (interacting multiple models: a quiet cruise model and a lively "
+        "manoeuvre model), or seed-003. imm gives better speeds (fixed true camera, "
+        "CenterNet, 10-40 s of the demo's traffic: 2.31 → 2.06 km/h, within 60 m 1.75 → "
+        "1.62) but follows a turn later, which cost conflicts in two of four replays, so "
+        "ca stays the default.",
     )
     process_noise: float | None = Field(
         None, gt=0, le=100, description="Process noise spectral density of the ground "
-        "filter: white-noise jerk (ca, m²/s⁵) or acceleration (cv, m²/s³); None: the "
-        "filter's default (ca 1.0, cv 2.0).",
+        "filter: white-noise jerk (ca, m²/s⁵) or acceleration (cv, m²/s³); for imm a factor "
+        "on its two models' (cv 0.1, ca 3.0); None: the filter's default (ca 1.0, cv 2.0).",
     )
     max_age_s: float = Field(1.0, gt=0, le=30, description="Drop a lost track after this, s.")
     high_threshold: float | None = Field(

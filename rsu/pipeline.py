@@ -65,7 +65,7 @@ _DEFAULT_DIMS = {
     "bicycle": (1.8, 0.6, 1.7),
     "motorcycle": (2.1, 0.8, 1.4),
 }
-_FILTERS = {"cv": "kalman-cv", "ca": "kalman-ca", "baseline": "seed003"}
+_FILTERS = {"cv": "kalman-cv", "ca": "kalman-ca", "imm": "kalman-imm", "baseline": "seed003"}
 #: Ground positions farther than this from the camera are not reported, m.
 MAX_RANGE_M = 1000.0
 #: A track's class is the keypoint network's vote once it is this sure on average.

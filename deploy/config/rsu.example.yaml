@@ -137,11 +137,12 @@ geo:
   alt_m: 35.0
 
 tracking:
-  # Ground-plane filter: cv (constant velocity), ca (constant acceleration) or baseline
+  # Ground-plane filter: ca (constant acceleration), cv (constant velocity), imm (the
+  # two mixed by how well each predicts: better speeds, later on turns) or baseline
   # (seed-003: every 5th frame, moving average of 3).
   ground_model: ca
-  # Its process noise: white-noise jerk (ca, m²/s⁵) or acceleration (cv, m²/s³);
-  # null = the filter's default (ca 1.0, cv 2.0).
+  # Its process noise: white-noise jerk (ca, m²/s⁵) or acceleration (cv, m²/s³), for imm
+  # a factor on its two models' (0.1 and 3.0); null = the filter's default (ca 1.0, cv 2.0).
   process_noise: null
   # Drop a track not seen for this long, s.
   max_age_s: 1.0

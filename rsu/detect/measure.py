@@ -105,7 +105,7 @@ def _filter_accuracy() -> list[dict[str, Any]]:
     accel = (vel @ a) / speed
     k = t >= 2.0
     rows = []
-    for name in ("kalman-cv", "kalman-ca", "seed003"):
+    for name in ("kalman-cv", "kalman-ca", "kalman-imm", "seed003"):
         errs, us = [], []
         for seed in range(5):
             z = pos + np.random.default_rng(seed).normal(0, noise, pos.shape)

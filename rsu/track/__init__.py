@@ -1,8 +1,9 @@
 """Tracking: image-space association (ByteTrack) and per-track ground-plane filters.
 
 :func:`create_motion_filter` picks the per-track ground filter by name:
-``"kalman-ca"`` (default), ``"kalman-cv"`` or ``"seed003"`` (the seed-003 smoothing
-baseline); an unknown name raises :class:`ConfigError` listing the valid ones.
+``"kalman-ca"`` (default), ``"kalman-cv"``, ``"kalman-imm"`` (the two mixed) or
+``"seed003"`` (the seed-003 smoothing baseline); an unknown name raises
+:class:`ConfigError` listing the valid ones.
 """
 
 from __future__ import annotations
@@ -11,10 +12,11 @@ from typing import Any
 
 from rsu.errors import ConfigError
 from rsu.track.bytetrack import ByteTracker, Track, TrackState
+from rsu.track.imm import GroundIMM
 from rsu.track.kalman import GroundKalman, GroundState
 from rsu.track.smoothing_baseline import SmoothingBaseline, refine_trajectory
 
-MOTION_FILTERS = ("kalman-ca", "kalman-cv", "seed003")
+MOTION_FILTERS = ("kalman-ca", "kalman-cv", "kalman-imm", "seed003")
 
 
 def create_motion_filter(
@@ -25,6 +27,8 @@ def create_motion_filter(
         return GroundKalman("ca", **options)
     if name == "kalman-cv":
         return GroundKalman("cv", **options)
+    if name == "kalman-imm":
+        return GroundIMM(**options)
     if name == "seed003":
         return SmoothingBaseline(**options)
     raise ConfigError(f"unknown motion filter {name!r}; valid: {', '.join(MOTION_FILTERS)}")
@@ -33,6 +37,7 @@ def create_motion_filter(
 __all__ = [
     "MOTION_FILTERS",
     "ByteTracker",
+    "GroundIMM",
     "GroundKalman",
     "GroundState",
     "SmoothingBaseline",

@@ -499,8 +499,9 @@ def test_a_ground_filter_sure_of_the_wrong_place_starts_again(reset_s) -> None:
         assert off < 0.3, off
 
 
-@pytest.mark.parametrize(("model", "q", "want"), [("ca", None, 1.0), ("ca", 0.3, 0.3),
-                                                   ("cv", None, 2.0)])
+@pytest.mark.parametrize(("model", "q", "want"), [
+    ("ca", None, 1.0), ("ca", 0.3, 0.3), ("cv", None, 2.0), ("imm", None, (0.1, 3.0)),
+    ("imm", 2.0, (0.2, 6.0))])
 def test_the_ground_filter_takes_its_model_and_noise_from_the_config(model, q, want) -> None:
     from calibration.camera import Camera
 
@@ -514,7 +515,9 @@ def test_the_ground_filter_takes_its_model_and_noise_from_the_config(model, q, w
         (info,) = pipe.tracks.values()
     finally:
         pipe.close()
-    assert (info.motion.model, info.motion.q) == (model, want)
+    assert validate_config({}, "test").tracking.ground_model == "ca"  # the default
+    q_used = info.motion.q_models if model == "imm" else info.motion.q
+    assert info.motion.model == model and q_used == pytest.approx(want)
     assert info.motion.reset_after_s == 0.5 and info.motion.gate == 3.0
     with pytest.raises(ConfigError, match="process_noise"):
         validate_config({"tracking": {"process_noise": 0}}, "test")

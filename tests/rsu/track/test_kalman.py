@@ -66,12 +66,16 @@ def errors():
 def test_constant_acceleration_track_within_tolerances(errors):
     """25 fps, 0.3 m position noise, 5 noise seeds. Tolerances: CA speed MAE < 0.35 m/s
     (1.26 km/h), heading MAE < 2°, longitudinal acceleration MAE < 0.5 m/s²; CV (which
-    lags an accelerating vehicle) speed < 0.5 m/s, heading < 3.5°. Measured when written:
+    lags an accelerating vehicle) speed < 0.5 m/s, heading < 3.5°; the IMM of the two
+    in between. Measured when written:
     CA 0.23 m/s, 1.3°, 0.28 m/s²; CV 0.32 m/s, 2.3°; seed-003 baseline 0.55 m/s, 3.6°,
     3.6 m/s²."""
-    ca, cv = errors["kalman-ca"], errors["kalman-cv"]
+    ca, cv, imm = errors["kalman-ca"], errors["kalman-cv"], errors["kalman-imm"]
     assert ca[0] < 0.35 and ca[1] < 2.0 and ca[2] < 0.5
     assert cv[0] < 0.5 and cv[1] < 3.5
+    # the mixture, on a track its constant-acceleration model fits exactly: between the
+    # two (measured 0.27 m/s, 1.9°, 0.36 m/s²)
+    assert imm[0] < 0.3 and imm[1] < 2.5 and imm[2] < 0.45
 
 
 def test_kalman_beats_seed003_baseline(errors):
@@ -89,6 +93,7 @@ def test_reported_speed_uncertainty_is_consistent(errors):
     propagation and the filter's conservative process noise make it a little wide)."""
     assert 0.85 <= errors["kalman-ca"][3] <= 1.0
     assert 0.85 <= errors["kalman-cv"][3] <= 1.0
+    assert 0.85 <= errors["kalman-imm"][3] <= 1.0
 
 
 def test_irregular_time_steps_and_predict():
@@ -133,7 +138,7 @@ def test_measurement_covariance_and_errors():
         GroundKalman().predict(1.0)
     with pytest.raises(ConfigError, match="motion model"):
         GroundKalman("singer")
-    with pytest.raises(ConfigError, match="valid: kalman-ca, kalman-cv, seed003"):
+    with pytest.raises(ConfigError, match="valid: kalman-ca, kalman-cv, kalman-imm, seed003"):
         create_motion_filter("particle")
 
 
