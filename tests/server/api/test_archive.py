@@ -32,8 +32,11 @@ def test_download_refuses_path_traversal(
     feed(backoffice, objects(0, 1))
     backoffice.writer.flush()
     day = next((backoffice.writer.root / "rsu-1").iterdir())
-    # A symlink planted inside the archive that points outside it.
-    os.symlink(secret, day / "23.csv")
+    # A symlink planted inside the archive that points outside it, named as an hour file
+    # of that day the feed did not write (the feed's own hour is the current one).
+    taken = {p.name for p in day.iterdir()}
+    planted = next(f"{h:02d}.csv" for h in range(24) if f"{h:02d}.csv" not in taken)
+    os.symlink(secret, day / planted)
     os.symlink(tmp_path, backoffice.writer.root / "evil")
     attempts = [
         "/api/v1/archive/rsu-1/../../secret.csv",
@@ -41,7 +44,7 @@ def test_download_refuses_path_traversal(
         "/api/v1/archive/rsu-1/2025-01-01/..%2F..%2F..%2Fsecret.csv",
         "/api/v1/archive/rsu-1/%2E%2E/%2E%2E",
         f"/api/v1/archive/rsu-1/{day.name}/..%2f..%2f..%2fsecret.csv",
-        f"/api/v1/archive/rsu-1/{day.name}/23.csv",
+        f"/api/v1/archive/rsu-1/{day.name}/{planted}",
         "/api/v1/archive/evil/secret.csv/10.csv",
         f"/api/v1/archive/rsu-1/{day.name}/images/..%2F..%2F..%2F..%2Fsecret.csv",
         "/api/v1/archive/rsu-1/2025-01-01/%00.csv",
