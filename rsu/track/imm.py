@@ -105,6 +105,11 @@ class GroundIMM(GroundKalman):
             ps.append(f @ p0 @ f.T + qm)
         return xs, ps, c
 
+    def _split(self) -> None:
+        """Both models start from the single estimate in ``x``, ``P``, equally likely."""
+        self.xs, self.Ps = [self.x.copy(), self.x.copy()], [self.P.copy(), self.P.copy()]
+        self.mu = np.array([0.5, 0.5])
+
     def _combine(self) -> None:
         x = self.mu[0] * self.xs[0] + self.mu[1] * self.xs[1]
         p = sum(self.mu[i] * (self.Ps[i] + np.outer(self.xs[i] - x, self.xs[i] - x))
@@ -129,8 +134,7 @@ class GroundIMM(GroundKalman):
         r = self._r(pos_std)
         if self.x is None:
             state = super().update(t, z, r)
-            self.xs, self.Ps = [self.x.copy(), self.x.copy()], [self.P.copy(), self.P.copy()]
-            self.mu = np.array([0.5, 0.5])
+            self._split()
             return state
         t = float(t)
         xs, ps, c = self._mixed_prediction(t)
@@ -154,18 +158,12 @@ class GroundIMM(GroundKalman):
             xs[j] = x + k @ nu
             ps[j] = ikh @ p @ ikh.T + k @ rj @ k.T
             log_l[j] = -0.5 * d2 - 0.5 * math.log(max(float(np.linalg.det(s)), 1e-300))
+        if self._restart_due(t, all(gated)):
+            state = self._restart(t, z, r, self.x)  # the last combined state as the guess
+            self._split()
+            return state
         if all(gated):
             self.n_gated += 1
-            if self._gated_since is None:
-                self._gated_since = t
-            elif self.reset_after_s is not None and t - self._gated_since >= self.reset_after_s:
-                x_guess = self.mu[0] * self.xs[0] + self.mu[1] * self.xs[1]
-                state = self._restart(t, z, r, x_guess)
-                self.xs, self.Ps = [self.x.copy(), self.x.copy()], [self.P.copy(), self.P.copy()]
-                self.mu = np.array([0.5, 0.5])
-                return state
-        else:
-            self._gated_since = None
         lw = np.log(np.maximum(c, 1e-300)) + log_l
         mu = np.exp(lw - lw.max())
         self.mu = mu / mu.sum()

@@ -215,19 +215,14 @@ class GroundKalman:
         s_inv = np.array([[s[1, 1], -s[0, 1]], [-s[1, 0], s[0, 0]]]) / det
         if self.gate is not None:
             d = math.sqrt(max(float(nu @ s_inv @ nu), 0.0))
+            if self._restart_due(float(t), d > self.gate):
+                return self._restart(float(t), z, r, x)
             if d > self.gate:
-                if self._gated_since is None:
-                    self._gated_since = float(t)
-                elif (self.reset_after_s is not None
-                      and float(t) - self._gated_since >= self.reset_after_s):
-                    return self._restart(float(t), z, r, x)
                 r = r * (d / self.gate)
                 s = p[:2, :2] + r
                 det = s[0, 0] * s[1, 1] - s[0, 1] * s[1, 0]
                 s_inv = np.array([[s[1, 1], -s[0, 1]], [-s[1, 0], s[0, 0]]]) / det
                 self.n_gated += 1
-            else:
-                self._gated_since = None
         k = p[:, :2] @ s_inv  # P Hᵀ S⁻¹
         x = x + k @ nu
         # Joseph form: stays symmetric positive-definite over thousands of updates
@@ -236,6 +231,17 @@ class GroundKalman:
         self.x, self.P, self.t = x, p, float(t)
         self.n_updates += 1
         return self.state()
+
+    def _restart_due(self, t: float, gated: bool) -> bool:
+        """Track the current run of gated fixes; True when it has lasted
+        ``reset_after_s`` (the caller then restarts the filter at the fix)."""
+        if not gated:
+            self._gated_since = None
+            return False
+        if self._gated_since is None:
+            self._gated_since = t
+            return False
+        return self.reset_after_s is not None and t - self._gated_since >= self.reset_after_s
 
     def _restart(self, t: float, z: np.ndarray, r: np.ndarray, x: np.ndarray) -> GroundState:
         """Start again at measurement ``z``: the fixes have disagreed with the prediction

@@ -427,9 +427,10 @@ class BusLeavesDetector:
         return Detections(np.array([[180.0, 225.0, 300.0, 259.0]]), [0.9], [class_id("car")])
 
 
-def _track_ids_per_frame(tracking: dict, detector, frames: int) -> list[list[int]]:
-    """Object ids per frame of a boxes-only pipeline (fixed 640×480 camera, no keypoints)
-    with the ``tracking`` config section, on ``detector``'s boxes over a black image."""
+def _boxes_only_run(tracking: dict, detector, frames: int):
+    """A boxes-only pipeline (fixed 640×480 camera, no keypoints) with the ``tracking``
+    config section, run on ``detector``'s boxes over a black image at 25 fps. Returns the
+    objects of each frame, the camera and the (closed) pipeline."""
     from calibration.camera import Camera
 
     cam = Camera.from_pose(800.0, 8.0, math.radians(8), cx=320, cy=240, image_size=(640, 480))
@@ -439,10 +440,16 @@ def _track_ids_per_frame(tracking: dict, detector, frames: int) -> list[list[int
     pipe = EdgePipeline(cfg, image_size=(640, 480), detector=detector)
     img = np.zeros((480, 640, 3), np.uint8)
     try:
-        return [[int(o.id) for o in pipe.process(Frame(img, TS0 + k / 25.0, k)).objects.objects]
+        objs = [pipe.process(Frame(img, TS0 + k / 25.0, k)).objects.objects
                 for k in range(frames)]
     finally:
         pipe.close()
+    return objs, cam, pipe
+
+
+def _track_ids_per_frame(tracking: dict, detector, frames: int) -> list[list[int]]:
+    """Object ids per frame of :func:`_boxes_only_run`."""
+    return [[int(o.id) for o in row] for row in _boxes_only_run(tracking, detector, frames)[0]]
 
 
 @pytest.mark.parametrize("ratio", [None, 2.0])
@@ -471,19 +478,8 @@ class StepDetector:
 
 @pytest.mark.parametrize("reset_s", [None, 0.5])
 def test_a_ground_filter_sure_of_the_wrong_place_starts_again(reset_s) -> None:
-    from calibration.camera import Camera
-
     assert validate_config({}, "test").tracking.filter_reset_s == 0.5  # the default
-    cam = Camera.from_pose(800.0, 8.0, math.radians(8), cx=320, cy=240, image_size=(640, 480))
-    cfg = validate_config({
-        **fixed_camera(cam), "zenoh": {"enabled": False}, "keypoints": {"enabled": False},
-        "tracking": {"filter_reset_s": reset_s}}, "test")
-    pipe = EdgePipeline(cfg, image_size=(640, 480), detector=StepDetector())
-    img = np.zeros((480, 640, 3), np.uint8)
-    try:
-        objs = [pipe.process(Frame(img, TS0 + k / 25.0, k)).objects.objects for k in range(100)]
-    finally:
-        pipe.close()
+    objs, cam, _ = _boxes_only_run({"filter_reset_s": reset_s}, StepDetector(), 100)
     before, after = objs[49][0], objs[-1][0]  # 2 s after the step
     assert before.id == after.id
     # where the localisation puts the car on the lower box (its offset from the box's
@@ -503,18 +499,9 @@ def test_a_ground_filter_sure_of_the_wrong_place_starts_again(reset_s) -> None:
     ("ca", None, 1.0), ("ca", 0.3, 0.3), ("cv", None, 2.0), ("imm", None, (0.1, 3.0)),
     ("imm", 2.0, (0.2, 6.0))])
 def test_the_ground_filter_takes_its_model_and_noise_from_the_config(model, q, want) -> None:
-    from calibration.camera import Camera
-
-    cam = Camera.from_pose(800.0, 8.0, math.radians(8), cx=320, cy=240, image_size=(640, 480))
-    cfg = validate_config({
-        **fixed_camera(cam), "zenoh": {"enabled": False}, "keypoints": {"enabled": False},
-        "tracking": {"ground_model": model, "process_noise": q}}, "test")
-    pipe = EdgePipeline(cfg, image_size=(640, 480), detector=StepDetector())
-    try:
-        pipe.process(Frame(np.zeros((480, 640, 3), np.uint8), TS0, 0))
-        (info,) = pipe.tracks.values()
-    finally:
-        pipe.close()
+    _, _, pipe = _boxes_only_run({"ground_model": model, "process_noise": q},
+                                 StepDetector(), 1)
+    (info,) = pipe.tracks.values()
     assert validate_config({}, "test").tracking.ground_model == "ca"  # the default
     q_used = info.motion.q_models if model == "imm" else info.motion.q
     assert info.motion.model == model and q_used == pytest.approx(want)
