@@ -108,6 +108,15 @@ class KeypointConfig(BaseModel):
         "simulated intersection: position 1.02 → 0.94 m on CenterNet boxes, 0.40 → 0.34 m "
         "on true boxes."
     )
+    class_from_fit: bool = Field(
+        True, description="Check the keypoint network's class votes against the vehicle's "
+        "shape: twice a second per track every class template is fitted to the keypoints "
+        "and the fits' likelihoods join the votes (a far bus the class head calls a car "
+        "gets the car's template, its size, and so its position and speed, wrong). Fixed "
+        "true camera, CenterNet boxes, 30 s of the simulated intersection: class accuracy "
+        "0.70 → 0.83 and 0.88 → 0.95 on two traffic draws, speed MAE 2.31 → 1.98 and "
+        "1.55 → 1.39 km/h."
+    )
     max_per_frame: int | None = Field(
         4, ge=1, le=256, description="Keypoint budget: at most this many vehicles per frame "
         "(those longest without keypoints first); the others coast on their ground filter "

@@ -11,6 +11,7 @@ then mapped to the truth id it matched most often. Figures:
 * speed MAE of objects whose track is at least ``settle_s`` old, at any range and (second
   figure) within ``max_range_m``;
 * identity switches (CLEAR-MOT: a true user matched to a different track than last time);
+* class accuracy: the share of matches whose object's class is the user's;
 * frames before ``score_from_s`` (scenario time) are left out of all of these (``rsu demo
   --score-after``: the figures once the self-calibration has had that long);
 * conflicts: a true conflict (minimum TTC < ``ttc_s``, or PET < ``pet_s``) is a target when
@@ -122,6 +123,9 @@ class Scorer:
     #: truth id → the track it was last matched to; identity switches counted so far
     last_track: dict[int, int] = field(default_factory=dict)
     id_switches: int = 0
+    #: matches whose object carries a class, and those whose class is the user's
+    class_matches: int = 0
+    class_hits: int = 0
 
     def add(self, result: FrameResult) -> None:
         truth = result.frame.truth
@@ -155,6 +159,10 @@ class Scorer:
                 if prev is not None and prev != int(obj.id):
                     self.id_switches += 1
                 self.last_track[int(u.id)] = int(obj.id)
+                cls = getattr(obj, "cls", None)
+                if cls is not None:
+                    self.class_matches += 1
+                    self.class_hits += cls == u.cls
                 self.first_seen.setdefault(obj.id, t_rel)
                 if obj.x_m is None or obj.y_m is None:
                     continue
@@ -277,5 +285,7 @@ class Scorer:
             "id_switches": self.id_switches,
             "truth_users_tracked": len(self.last_track),
             "detection_recall": self.matches / self.truth_seen if self.truth_seen else None,
+            "class_accuracy": (self.class_hits / self.class_matches
+                               if self.class_matches else None),
             "conflicts": self.conflict_scores(),
         }

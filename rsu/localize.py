@@ -94,6 +94,11 @@ class Localization:
         cov: (N, 2, 2) position covariance, m² (None: isotropic ``pos_std²``). A fix from
             keypoints is much less certain along the viewing ray than across it; a ground
             filter given the matrix weights each direction by what it is worth.
+        cost: (N,) robust cost of the template fit (half a χ² in keypoint-noise units,
+            Cauchy-capped, plus the priors' terms), also where the fit was then rejected
+            for too few agreeing keypoints; NaN where no fit was tried (too few keypoints);
+            None: not kept. Fits of the same keypoints with different templates compare
+            by it.
     """
 
     xy: FloatArray
@@ -103,6 +108,7 @@ class Localization:
     rmse_px: FloatArray
     from_keypoints: NDArray[np.bool_]
     cov: FloatArray | None = None
+    cost: FloatArray | None = None
 
     def __post_init__(self) -> None:
         n = len(self.heading)
@@ -112,6 +118,8 @@ class Localization:
         }
         if self.cov is not None:
             expected["cov"] = (n, 2, 2)
+        if self.cost is not None:
+            expected["cost"] = (n,)
         for name, shape in expected.items():
             got = np.shape(getattr(self, name))
             if got != shape:
@@ -542,6 +550,7 @@ def localize(
     scale = np.ones(n)
     used = np.zeros(n, dtype=bool)
     cov_xy = np.zeros((n, 2, 2))
+    fit_cost = np.full(n, np.nan)
 
     idx = np.flatnonzero(good)
     if len(idx):
@@ -569,7 +578,8 @@ def localize(
             second = np.arange(m, len(owner))
             better = cost[second] < cost[extra]
             best[extra[better]] = second[better]
-        p, info, res = p[best], info[best], res[best]
+        p, info, res, cost = p[best], info[best], res[best], cost[best]
+        fit_cost[idx] = cost
         r2 = np.sum(res**2, -1)
         usable = prob.w0 > 0
         inlier = usable & (r2 < CAUCHY_C**2)
@@ -602,4 +612,34 @@ def localize(
         xy[fb] = _box_fix(camera, bx[fb], length[fb], width[fb])
         heading[fb] = np.nan_to_num(head[fb], nan=0.0)
     cov_xy[~used] = np.eye(2) * pos_std[~used, None, None] ** 2
-    return Localization(xy, heading, scale, pos_std, rmse, used, cov_xy)
+    return Localization(xy, heading, scale, pos_std, rmse, used, cov_xy, fit_cost)
+
+
+def class_costs(
+    camera: Camera,
+    keypoints_px: FloatArray,
+    scores: FloatArray,
+    boxes: FloatArray,
+    candidates: Sequence[str],
+    *,
+    heading_prior: FloatArray | None = None,
+    templates: dict[str, VehicleTemplate] | None = None,
+) -> FloatArray:
+    """(N, K) robust cost of fitting each of K candidate class templates to N vehicles'
+    keypoints (one batched :func:`localize` of N·K fits; NaN where a fit fell back to the
+    box). The costs of one vehicle are half χ² values of the same keypoints, so their
+    differences are log-likelihood ratios of the classes' shapes: a far bus the class
+    head calls a car keeps its roof high above long-spaced wheels, which no car template
+    at any plausible scale reproduces."""
+    kp = np.asarray(keypoints_px, dtype=np.float64)
+    n, k = len(kp), len(candidates)
+    if k == 0:
+        raise InputError("class_costs: no candidate classes")
+    if n == 0:
+        return np.zeros((0, k))
+    rep = np.repeat(np.arange(n), k)
+    head = None if heading_prior is None else np.asarray(heading_prior, np.float64)[rep]
+    loc = localize(camera, kp[rep], np.asarray(scores, np.float64)[rep], list(candidates) * n,
+                   np.asarray(boxes, np.float64)[rep], heading_prior=head, templates=templates)
+    assert loc.cost is not None
+    return loc.cost.reshape(n, k)

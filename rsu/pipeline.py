@@ -37,6 +37,7 @@ from rsu.localize import (
     MIN_SCORE,
     box_agreement,
     box_ground_points,
+    class_costs,
     implied_box,
     in_front_of,
     localize,
@@ -70,6 +71,15 @@ _FILTERS = {"cv": "kalman-cv", "ca": "kalman-ca", "imm": "kalman-imm", "baseline
 MAX_RANGE_M = 1000.0
 #: A track's class is the keypoint network's vote once it is this sure on average.
 _CLASS_VOTE_MIN = 0.5
+#: Class checks by template fits: at most one per track this often, s; each class's
+#: log-likelihood relative to the best fit is tempered by this weight and capped at this
+#: many nats per check; the checks count up to this many (see TrackInfo.voted_class); a
+#: class the network never voted for has this share.
+_CLASS_CHECK_S = 0.5
+_CLASS_FIT_WEIGHT = 0.25
+_CLASS_FIT_CAP = 6.0
+_CLASS_FIT_CHECKS = 2
+_CLASS_SHARE_FLOOR = 0.02
 #: A track's heading is remembered (and used as the localisation prior) while its filter
 #: moves at least this fast (m/s) with at most this heading σ (rad).
 _HEADING_MIN_SPEED = 3.0
@@ -197,6 +207,12 @@ class TrackInfo:
     last_t: float
     class_votes: dict[str, float] = field(default_factory=dict)
     n_votes: int = 0
+    #: per class, the sum over class checks of the (capped) log-likelihood of the
+    #: vehicle's keypoints under its template relative to the best-fitting template
+    fit_ll: dict[str, float] = field(default_factory=dict)
+    n_fit_checks: int = 0
+    #: time of the last class check by template fits, s
+    last_class_t: float = -math.inf
     last_obs_t: float = -math.inf
     state: GroundState | None = None
     dims: tuple[float, float, float] | None = None
@@ -234,11 +250,37 @@ class TrackInfo:
         self.class_votes[cls] = self.class_votes.get(cls, 0.0) + score
         self.n_votes += 1
 
+    def add_fit_check(self, loglik: dict[str, float]) -> None:
+        """One class check: per class, the log-likelihood of the keypoints under its
+        template relative to the best one (≤ 0)."""
+        for c, v in loglik.items():
+            self.fit_ll[c] = self.fit_ll.get(c, 0.0) + v
+        self.n_fit_checks += 1
+
     def voted_class(self) -> str | None:
+        """The track's class: the network's votes (each frame's most likely class and its
+        probability), and — once the template fits were compared — their shape evidence.
+        None while the winner's share is below one half.
+
+        With fit checks, each class scores the log of its vote share (floored) plus the
+        mean fit log-likelihood times the number of checks, counted up to
+        ``_CLASS_FIT_CHECKS``: shape evidence can overrule a class head that sees a far bus
+        as a car, but a bias of the fits cannot outgrow the network's votes without bound."""
         if not self.class_votes:
             return None
-        cls, total = max(self.class_votes.items(), key=lambda kv: kv[1])
-        return cls if total / max(self.n_votes, 1) >= _CLASS_VOTE_MIN else None
+        if not self.fit_ll:
+            cls, total = max(self.class_votes.items(), key=lambda kv: kv[1])
+            return cls if total / max(self.n_votes, 1) >= _CLASS_VOTE_MIN else None
+        names = sorted(set(self.class_votes) | set(self.fit_ll))
+        weight = min(self.n_fit_checks, _CLASS_FIT_CHECKS) / self.n_fit_checks
+        score = np.array([
+            math.log(max(self.class_votes.get(c, 0.0) / max(self.n_votes, 1),
+                         _CLASS_SHARE_FLOOR))
+            + weight * self.fit_ll.get(c, 0.0) for c in names])
+        post = np.exp(score - score.max())
+        post /= post.sum()
+        best = int(np.argmax(post))
+        return names[best] if post[best] >= _CLASS_VOTE_MIN else None
 
 
 @dataclass
@@ -650,6 +692,9 @@ class EdgePipeline:
                     info.scale = 0.9 * info.scale + 0.1 * s
                     info.dims = (t.length_m * info.scale, t.width_m * info.scale,
                                  t.height_m * info.scale)
+                if self.config.keypoints.class_from_fit:
+                    self._check_classes(camera, frame.ts, tids, veh[loc.from_keypoints],
+                                        names, kp_xy, kp_score, boxes, prior)
             other = np.flatnonzero(~is_kp & ~_touches_border(boxes, self.image_size))
             if len(other):
                 ground[other] = box_ground_points(camera, boxes[other])
@@ -810,6 +855,30 @@ class EdgePipeline:
             self.selfcal.submit(VehicleObservation(ts, int(tids[i]), classes[i],
                                                    np.column_stack([uv, score])))
             info.last_obs_t = ts
+
+    def _check_classes(self, camera: Camera, ts: float, tids: np.ndarray, rows: np.ndarray,
+                       names: list[str], kp_xy: np.ndarray, kp_score: np.ndarray,
+                       boxes: np.ndarray, heading_prior: np.ndarray) -> None:
+        """Fit every class template to the keypoints of the vehicles due a class check
+        (those whose class comes from the keypoint network, at most every
+        ``_CLASS_CHECK_S`` per track) and record each class's shape log-likelihood."""
+        due = [i for i in rows.tolist() if names[i] in ("vehicle", "car")
+               and ts - self.tracks[int(tids[i])].last_class_t >= _CLASS_CHECK_S]
+        cands = [c for c in VEHICLE_CLASSES if c in self.templates]
+        if not due or len(cands) < 2:
+            return
+        idx = np.array(due)
+        cost = class_costs(camera, kp_xy[idx], kp_score[idx], boxes[idx], cands,
+                           heading_prior=heading_prior[idx], templates=dict(self.templates))
+        for k, i in enumerate(due):
+            info = self.tracks[int(tids[i])]
+            info.last_class_t = ts
+            c = cost[k]
+            if not np.all(np.isfinite(c)):
+                continue  # too few keypoints for any fit
+            ll = -_CLASS_FIT_WEIGHT * (c - c.min())
+            info.add_fit_check({n: float(max(v, -_CLASS_FIT_CAP))
+                                for n, v in zip(cands, ll, strict=True)})
 
     def _road_users(self, tids: np.ndarray, classes: list[str],
                     states: list[GroundState | None]) -> RoadUsers:

@@ -79,6 +79,10 @@ keypoints:
   # drop_visible = drop those the network calls visible, drop = drop all of them,
   # keep = keep them.
   occluded: drop_visible
+  # Check the network's class votes against the vehicle's shape: twice a second per track
+  # every class template is fitted to its keypoints and the fits' likelihoods join the
+  # votes (simulated intersection, CenterNet boxes: class accuracy 0.70 -> 0.83).
+  class_from_fit: true
   # Keypoint budget: at most this many vehicles per frame (longest-waiting first; the
   # others coast on their ground filter for the frame); null = all, every frame.
   max_per_frame: 4

@@ -63,6 +63,7 @@ def run(args: argparse.Namespace) -> int:
         ("detection recall / ID switches", f"{_fmt(s['detection_recall'])} / "
                                            f"{s['id_switches']} ({s['truth_users_tracked']} "
                                            f"users tracked)"),
+        ("class accuracy (matched users)", _fmt(s.get("class_accuracy"))),
         ("conflicts TTC<3s found", f"{c['found']} of {c['true_conflicts']} "
                                    f"(recall {_fmt(c['recall'])}, precision "
                                    f"{_fmt(c['precision'])}; {c['hidden_conflicts']} "

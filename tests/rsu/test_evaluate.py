@@ -182,3 +182,25 @@ def test_frames_before_score_from_are_left_out() -> None:
         r = s.conflict_scores()
         assert (r["true_conflicts"], r["found"]) == (1, found)
         assert s.matches == (4 if start == 0.0 else 2)
+
+
+def test_class_accuracy_is_the_share_of_matches_with_the_users_class() -> None:
+    from types import SimpleNamespace as NS
+
+    import numpy as np
+
+    from calibration.camera import Camera
+    from rsu.evaluate import Scorer
+
+    cam = Camera.from_pose(f=1000, height=10, tilt=0.3, cx=640, cy=360)
+    sc = Scorer(cam)
+    assert sc.summary(None)["class_accuracy"] is None
+    for t, cls in ((0.0, "car"), (0.1, "suv"), (0.2, "car"), (0.3, None)):
+        user = NS(id=7, box=np.array([100, 100, 200, 200.0]), xy=np.array([0.0, 30.0]),
+                  speed=10.0, cls="car", kind="vehicle")
+        obj = NS(id=1, x_m=None, y_m=None, speed_mps=None, cls=cls)
+        sc.add(NS(frame=NS(truth=NS(t=t, users=[user]), ts=1000.0 + t),
+                  objects=NS(objects=[obj]), detections=NS(xyxy=np.array([[100, 100, 200, 200]])),
+                  warnings=None))
+    # three matches carry a class, two of them the user's; the unclassed one is not counted
+    assert sc.summary(None)["class_accuracy"] == pytest.approx(2 / 3)

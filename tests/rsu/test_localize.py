@@ -8,7 +8,7 @@ import pytest
 from calibration.camera import Camera
 from calibration.templates import SHAPES
 from rsu.errors import InputError
-from rsu.localize import _rot, localize
+from rsu.localize import _rot, class_costs, localize
 
 
 @pytest.fixture
@@ -108,6 +108,33 @@ def test_inconsistent_keypoints_fall_back_to_the_box(camera) -> None:
     assert not loc.from_keypoints[0]
     assert loc.pos_std[0] >= 1.0 and np.isnan(loc.rmse_px[0])
     assert np.linalg.norm(loc.xy[0] - [1.0, 30.0]) < 2.5
+
+
+def test_class_costs_prefer_the_shape_the_keypoints_come_from(camera) -> None:
+    """Keypoints of a car, a van, a bus and a truck (1 px noise, far side hidden): each
+    class template is fitted to each vehicle; the true class fits best, and a bus fitted
+    with a car's template costs far more than with its own (the roof high above
+    long-spaced wheels no car at a plausible scale has)."""
+    rng = np.random.default_rng(3)
+    poses = [(-3.5, 25.0, np.pi / 2), (3.5, 40.0, -np.pi / 2), (0.0, 55.0, 0.2),
+             (-5.0, 35.0, 2.5)]
+    truth = ["car", "van", "bus", "truck"]
+    kp, boxes = synth(camera, poses, truth, rng)
+    scores = np.ones((4, 12))
+    scores[:, [1, 3, 5]] = 0.0
+    cands = ["car", "suv", "van", "pickup", "bus", "truck"]
+    cost = class_costs(camera, kp, scores, boxes, cands)
+    assert cost.shape == (4, 6) and np.all(np.isfinite(cost))
+    assert [cands[k] for k in np.argmin(cost, axis=1)] == truth
+    assert cost[2, 0] - cost[2, 4] > 20.0, cost[2]
+    # the plain fit reports the same cost for its own class
+    loc = localize(camera, kp, scores, truth, boxes)
+    assert np.allclose(loc.cost, cost[np.arange(4), [cands.index(c) for c in truth]])
+    # no keypoints: no fit, no cost
+    none = class_costs(camera, np.full((1, 12, 2), np.nan), np.zeros((1, 12)), boxes[:1], cands)
+    assert np.all(np.isnan(none))
+    with pytest.raises(InputError, match="no candidate"):
+        class_costs(camera, kp, scores, boxes, [])
 
 
 def test_position_prior(camera) -> None:

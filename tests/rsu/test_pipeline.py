@@ -21,7 +21,7 @@ from rsu.detections import Detections, box_iou, class_id
 from rsu.errors import ConfigError
 from rsu.evaluate import Scorer, scene_xy
 from rsu.localize import box_ground_points
-from rsu.pipeline import EdgePipeline
+from rsu.pipeline import EdgePipeline, TrackInfo
 from rsu.sources import Frame
 
 TS0 = 1_797_000_000.0
@@ -279,6 +279,65 @@ class UnsureKeypoints(TruthKeypoints):
         k = super().predict(image, boxes)
         return Keypoints(k.xy, k.score, k.visible, k.class_id,
                          np.full(len(k), self.class_score, np.float32), k.box)
+
+
+class CarSayingKeypoints(TruthKeypoints):
+    """True keypoints, but a class head that calls every vehicle a car (probability 0.8)."""
+
+    def predict(self, image, boxes):
+        k = super().predict(image, boxes)
+        return Keypoints(k.xy, k.score, k.visible, np.full(len(k), VEHICLE_CLASSES.index("car")),
+                         np.full(len(k), 0.8, np.float32), k.box)
+
+
+def test_shape_evidence_joins_the_class_votes_but_cannot_outgrow_them() -> None:
+    info = TrackInfo(motion=None, first_t=0.0, last_t=0.0)
+    for _ in range(10):
+        info.vote("car", 0.8)
+    assert info.voted_class() == "car"
+    # a far bus the class head calls a car: its keypoints fit the bus template, not the car
+    bus = TrackInfo(motion=None, first_t=0.0, last_t=0.0, class_votes=dict(info.class_votes),
+                    n_votes=info.n_votes)
+    for _ in range(2):
+        bus.add_fit_check({"car": -6.0, "suv": -6.0, "bus": 0.0, "truck": -3.0})
+    assert bus.voted_class() == "bus"
+    # many checks each slightly for an SUV count as two: the votes' 0.8 for a car stand
+    suv = TrackInfo(motion=None, first_t=0.0, last_t=0.0, class_votes=dict(info.class_votes),
+                    n_votes=info.n_votes)
+    for _ in range(20):
+        suv.add_fit_check({"car": -1.5, "suv": 0.0})
+    assert suv.voted_class() == "car"
+    # votes split three ways and fits that cannot tell the classes apart: no class yet
+    even = TrackInfo(motion=None, first_t=0.0, last_t=0.0,
+                     class_votes={"car": 4.0, "suv": 4.0, "van": 2.0}, n_votes=10)
+    even.add_fit_check({"car": 0.0, "suv": 0.0, "van": 0.0})
+    assert even.voted_class() is None
+
+
+@pytest.mark.parametrize("from_fit", [True, False])
+def test_template_fits_correct_a_class_head_that_calls_everything_a_car(from_fit) -> None:
+    """30 s into the simulated intersection, 6 s at 10 fps, fixed true camera, true boxes
+    without classes and true keypoints whose class head says "car" (0.8) for every
+    vehicle: the fits' shape evidence makes the other classes, vans, pickups, trucks."""
+    from rsu.sim.scenario import load_scenario
+    from rsu.sim.simulation import Simulation
+
+    sc = load_scenario("intersection")
+    sim = Simulation(sc.model_copy(update={"duration": 21.0}), seed=0)
+    det = GenericDetector()
+    cfg = validate_config({"zenoh": {"enabled": False}, **fixed_camera(sim.camera),
+                           "keypoints": {"class_from_fit": from_fit}}, "test")
+    pipe = EdgePipeline(cfg, image_size=sim.size, detector=det,
+                        keypoints=CarSayingKeypoints(det, 1.0))
+    scorer = Scorer(sim.camera)
+    for k, t in enumerate(sim.frame_times(6.0, start=15.0)[::3]):
+        img, truth = sim.render_at(float(t))
+        det.truth = truth
+        scorer.add(pipe.process(Frame(img, TS0 + float(t), k, truth)))
+    pipe.close()
+    acc = scorer.summary(None)["class_accuracy"]
+    # without the fits every vehicle is a car (cars and pedestrians are 53 % of the users)
+    assert (acc >= 0.70) if from_fit else (0.45 <= acc <= 0.60), acc
 
 
 def _observations_fed(config: dict, detector, keypoints=None, frames: int = 24) -> int:
