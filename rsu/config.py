@@ -241,6 +241,14 @@ class TrackingConfig(BaseModel):
     still_window_s: float = Field(
         1.0, gt=0, le=10, description="Window of the standing-still test, s.",
     )
+    still_inlier_fraction: float = Field(
+        0.8, gt=0, le=1,
+        description="Standing still: at least this share of the window's bottom-centres "
+        "within still_px / 2 of their median (a box that jumps for a frame or two does not "
+        "make a parked vehicle move); 1: all of them within still_px of each other. Fixed "
+        "true camera, CenterNet boxes, 30 s of the simulated intersection, 0.8 against 1: "
+        "speed MAE 1.98 → 1.74 and 1.39 → 1.34 km/h on two traffic draws.",
+    )
 
 
 class ZenohConfig(BaseModel):

@@ -230,10 +230,12 @@ class TrackInfo:
     foot: deque[tuple[float, float, float]] = field(default_factory=deque)
 
     def standing_still(self, t: float, u: float, v: float, window_s: float,
-                       tol_px: float) -> bool:
+                       tol_px: float, inlier_fraction: float = 1.0) -> bool:
         """Record the box's bottom-centre (u, v) at ``t``; True when it has stayed within
         ``tol_px`` over the last ``window_s`` (a track seen that long, without a gap of
-        more than a quarter of the window)."""
+        more than a quarter of the window). With ``inlier_fraction`` < 1 that share of the
+        window's points must lie within ``tol_px / 2`` of their median instead: a detector
+        box that jumps for a frame or two does not make a parked bus move."""
         foot = self.foot
         if foot and t - foot[-1][0] > window_s / 4:
             foot.clear()  # a gap (lost, coasting): the box may have moved meanwhile
@@ -244,7 +246,11 @@ class TrackInfo:
             return False
         us = [a for _, a, _ in foot]
         vs = [b for _, _, b in foot]
-        return math.hypot(max(us) - min(us), max(vs) - min(vs)) <= tol_px
+        if inlier_fraction >= 1.0:
+            return math.hypot(max(us) - min(us), max(vs) - min(vs)) <= tol_px
+        mu, mv = float(np.median(us)), float(np.median(vs))
+        near = sum(math.hypot(a - mu, b - mv) <= tol_px / 2 for a, b in zip(us, vs, strict=True))
+        return near >= inlier_fraction * len(us)
 
     def vote(self, cls: str, score: float) -> None:
         self.class_votes[cls] = self.class_votes.get(cls, 0.0) + score
@@ -713,7 +719,7 @@ class EdgePipeline:
             # not become a speed, nor a queue of stopped cars a set of TTC conflicts.
             still = tcfg.still_px is not None and info.standing_still(
                 frame.ts, float(boxes[i, 0] + boxes[i, 2]) / 2, float(boxes[i, 3]),
-                tcfg.still_window_s, tcfg.still_px)
+                tcfg.still_window_s, tcfg.still_px, tcfg.still_inlier_fraction)
             if np.all(np.isfinite(ground[i])):
                 try:
                     meas = pos_cov.get(i) if isinstance(info.motion, GroundKalman) else None

@@ -174,6 +174,10 @@ tracking:
   still_px: 2.0
   # Length of that test's window, s.
   still_window_s: 1.0
+  # Standing still: at least this share of the window's bottom-centres within still_px / 2
+  # of their median (a box the detector shifts for a frame or two does not make a parked
+  # vehicle move); 1 = all of them within still_px of each other.
+  still_inlier_fraction: 0.8
   # A ground filter whose fixes have all been outside its innovation gate for this long
   # starts again at the latest fix (a track that took over another road user would only
   # creep towards it, metres off for seconds); null = off.

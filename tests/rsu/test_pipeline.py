@@ -614,6 +614,29 @@ def test_standing_still_needs_a_full_window_without_gaps() -> None:
     assert not moving  # 5 px in the last second
 
 
+@pytest.mark.parametrize("fraction", [1.0, 0.8])
+def test_a_box_that_jumps_for_two_frames_stands_still_by_its_inliers(fraction) -> None:
+    """A parked car's box bottom-centre jitters by ±0.4 px at 25 fps; in one second of it
+    the detector shifts the box by 12 px for two frames. All points within 2 px: not
+    still until the jump has left the window; 80 % of them within 1 px of the median:
+    still throughout. A box creeping 5 px a second is still by neither test."""
+    from rsu.pipeline import TrackInfo
+
+    info = TrackInfo(motion=None, first_t=0.0, last_t=0.0)
+    got = []
+    for k in range(75):
+        jump = 12.0 if k in (40, 41) else 0.0
+        got.append(info.standing_still(k / 25, 100.0 + 0.4 * (-1) ** k + jump, 200.0, 1.0,
+                                       2.0, fraction))
+    window = got[40:67]  # the frames whose 1-s window holds the jump
+    assert (all(window) if fraction < 1.0 else not any(window)), window
+    assert all(got[25:40]) and all(got[67:])
+    creep = TrackInfo(motion=None, first_t=0.0, last_t=0.0)
+    moving = [creep.standing_still(k / 25, 100.0 + 0.2 * k, 200.0, 1.0, 2.0, fraction)
+              for k in range(50)]
+    assert not any(moving)
+
+
 class QueueScene:
     """Two parked cars in one lane, the far one 3 m behind the near one (the camera looks
     along the lane): boxes and keypoints projected from the car template, the far car's
