@@ -626,11 +626,11 @@ def class_costs(
     templates: dict[str, VehicleTemplate] | None = None,
 ) -> FloatArray:
     """(N, K) robust cost of fitting each of K candidate class templates to N vehicles'
-    keypoints (one batched :func:`localize` of N·K fits; NaN where a fit fell back to the
-    box). The costs of one vehicle are half χ² values of the same keypoints, so their
-    differences are log-likelihood ratios of the classes' shapes: a far bus the class
-    head calls a car keeps its roof high above long-spaced wheels, which no car template
-    at any plausible scale reproduces."""
+    keypoints (one batched :func:`localize` of N·K fits; a vehicle with too few keypoints
+    for any fit has NaN throughout). The costs of one vehicle are half χ² values of the
+    same keypoints, so their differences are log-likelihood ratios of the classes' shapes:
+    a far bus the class head calls a car keeps its roof high above long-spaced wheels,
+    which no car template at any plausible scale reproduces."""
     kp = np.asarray(keypoints_px, dtype=np.float64)
     n, k = len(kp), len(candidates)
     if k == 0:

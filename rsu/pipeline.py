@@ -71,6 +71,9 @@ _FILTERS = {"cv": "kalman-cv", "ca": "kalman-ca", "imm": "kalman-imm", "baseline
 MAX_RANGE_M = 1000.0
 #: A track's class is the keypoint network's vote once it is this sure on average.
 _CLASS_VOTE_MIN = 0.5
+#: Detector class names the keypoint network's class (and the fits' shape evidence)
+#: replaces: class-agnostic detectors and COCO's "car"; bus and truck from COCO stand.
+_REFINED_NAMES = ("vehicle", "car")
 #: Class checks by template fits: at most one per track this often, s; each class's
 #: log-likelihood relative to the best fit is tempered by this weight and capped at this
 #: many nats per check; the checks count up to this many (see TrackInfo.voted_class); a
@@ -266,7 +269,7 @@ class TrackInfo:
     def voted_class(self) -> str | None:
         """The track's class: the network's votes (each frame's most likely class and its
         probability), and — once the template fits were compared — their shape evidence.
-        None while the winner's share is below one half.
+        None while the winner's share (with fit checks: its posterior) is below one half.
 
         With fit checks, each class scores the log of its vote share (floored) plus the
         mean fit log-likelihood times the number of checks, counted up to
@@ -652,9 +655,9 @@ class EdgePipeline:
             voted = info.voted_class() if is_kp[i] else None
             # A detector that only says "vehicle" (motion) or "car" (COCO) learns the finer
             # class from the keypoint network; bus/truck from COCO detectors stand.
-            if voted is not None and names[i] in ("vehicle", "car"):
+            if voted is not None and names[i] in _REFINED_NAMES:
                 classes.append(voted)
-            elif names[i] in ("vehicle", "car"):
+            elif names[i] in _REFINED_NAMES:
                 classes.append("car")
                 class_sure[i] = False  # "car" until the network's votes say otherwise
             else:
@@ -868,7 +871,7 @@ class EdgePipeline:
         """Fit every class template to the keypoints of the vehicles due a class check
         (those whose class comes from the keypoint network, at most every
         ``_CLASS_CHECK_S`` per track) and record each class's shape log-likelihood."""
-        due = [i for i in rows.tolist() if names[i] in ("vehicle", "car")
+        due = [i for i in rows.tolist() if names[i] in _REFINED_NAMES
                and ts - self.tracks[int(tids[i])].last_class_t >= _CLASS_CHECK_S]
         cands = [c for c in VEHICLE_CLASSES if c in self.templates]
         if not due or len(cands) < 2:
