@@ -123,6 +123,11 @@ class SelfCalWorker:
     ``on_version(estimate)`` is called from the worker thread with each newly published
     estimate. The queue is bounded: when full, observations are dropped and counted
     (the calibrator needs many vehicles, not every frame of each).
+
+    ``inline``: no thread; observations are taken at once and :meth:`tick` refines every
+    ``refine_every_s`` of frame time on the caller's thread. A file replayed faster than
+    real time then gives the same cameras on every run, whatever the machine's load (in
+    the background, how many frames pass during a solve depends on the CPU).
     """
 
     def __init__(
@@ -132,6 +137,7 @@ class SelfCalWorker:
         *,
         refine_every_s: float = 2.0,
         maxsize: int = 2000,
+        inline: bool = False,
     ) -> None:
         self.calibrator = calibrator
         self._on_version = on_version
@@ -140,11 +146,19 @@ class SelfCalWorker:
         self.dropped = 0
         self.refinements = 0
         self.errors = 0
+        self.inline = inline
+        self._next_refine_ts: float | None = None
         self._idle = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="selfcal", daemon=True)
-        self._thread.start()
+        self._idle.set()
+        self._thread: threading.Thread | None = None
+        if not inline:
+            self._thread = threading.Thread(target=self._run, name="selfcal", daemon=True)
+            self._thread.start()
 
     def submit(self, obs: VehicleObservation) -> None:
+        if self.inline:
+            self._update(obs)
+            return
         try:
             self._q.put_nowait(obs)
             self._idle.clear()
@@ -163,6 +177,26 @@ class SelfCalWorker:
         if self.calibrator.version != before and self.calibrator.published is not None:
             self._on_version(self.calibrator.published)
 
+    def _update(self, obs: VehicleObservation) -> None:
+        try:
+            self.calibrator.update(obs)
+        except CalibrationError as exc:
+            self.errors += 1
+            log.debug("observation rejected: %s", exc)
+
+    def tick(self, ts: float) -> None:
+        """Inline mode: refine when ``refine_every_s`` of frame time has passed since the
+        last refinement (the first one that long after the first frame). A no-op in the
+        background, where the worker keeps its own clock."""
+        if not self.inline:
+            return
+        if self._next_refine_ts is None:
+            self._next_refine_ts = ts + self._refine_every
+        elif ts >= self._next_refine_ts:
+            if self.calibrator.pending:
+                self._refine()
+            self._next_refine_ts = ts + self._refine_every
+
     def _run(self) -> None:
         next_refine = time.monotonic() + self._refine_every
         while True:
@@ -174,11 +208,7 @@ class SelfCalWorker:
             if obs is None:
                 return
             if obs is not False:
-                try:
-                    self.calibrator.update(obs)
-                except CalibrationError as exc:
-                    self.errors += 1
-                    log.debug("observation rejected: %s", exc)
+                self._update(obs)
             if time.monotonic() >= next_refine:
                 if self.calibrator.pending:
                     self._refine()
@@ -197,8 +227,9 @@ class SelfCalWorker:
             self._refine()
 
     def close(self) -> None:
-        self._q.put(None)
-        self._thread.join(5.0)
+        if self._thread is not None:
+            self._q.put(None)
+            self._thread.join(5.0)
 
 
 @dataclass
@@ -266,7 +297,7 @@ class TrackInfo:
             self.fit_ll[c] = self.fit_ll.get(c, 0.0) + v
         self.n_fit_checks += 1
 
-    def voted_class(self) -> str | None:
+    def voted_class(self, shape: bool = True) -> str | None:
         """The track's class: the network's votes (each frame's most likely class and its
         probability), and — once the template fits were compared — their shape evidence.
         None while the winner's share (with fit checks: its posterior) is below one half.
@@ -274,10 +305,11 @@ class TrackInfo:
         With fit checks, each class scores the log of its vote share (floored) plus the
         mean fit log-likelihood times the number of checks, counted up to
         ``_CLASS_FIT_CHECKS``: shape evidence can overrule a class head that sees a far bus
-        as a car, but a bias of the fits cannot outgrow the network's votes without bound."""
+        as a car, but a bias of the fits cannot outgrow the network's votes without bound.
+        ``shape=False``: the votes alone."""
         if not self.class_votes:
             return None
-        if not self.fit_ll:
+        if not self.fit_ll or not shape:
             cls, total = max(self.class_votes.items(), key=lambda kv: kv[1])
             return cls if total / max(self.n_votes, 1) >= _CLASS_VOTE_MIN else None
         names = sorted(set(self.class_votes) | set(self.fit_ll))
@@ -434,7 +466,10 @@ class EdgePipeline:
         keypoints: Any = None,
         initial_camera: tuple[Camera, int, dict[str, Any]] | None = None,
         on_camera: Callable[[CalibrationMessage], None] | None = None,
+        replay: bool = False,
     ) -> None:
+        """``replay``: the frames come from a file faster than real time; with
+        ``calibration.inline`` unset the self-calibration then runs inline (reproducible)."""
         self.config = config
         self.image_size = (int(image_size[0]), int(image_size[1]))
         self.sequencer = Sequencer()
@@ -504,6 +539,7 @@ class EdgePipeline:
                                    moved_confirm=c.calibration.moved_confirm)),
                 self._on_selfcal_version,
                 refine_every_s=c.calibration.refine_every_s,
+                inline=replay if c.calibration.inline is None else c.calibration.inline,
             )
         self.frames = 0
         self.stage_ms: dict[str, float] = {}
@@ -648,26 +684,32 @@ class EdgePipeline:
             flat[ok.reshape(-1)] = apply_transform(flat[ok.reshape(-1)], to_ref)
             kp_xy = flat.reshape(n, 12, 2)
 
-        classes = []
+        # A detector that only says "vehicle" (motion) or "car" (COCO) learns the finer
+        # class from the keypoint network (and the template fits' shape evidence);
+        # bus/truck from COCO detectors stand. The self-calibration takes the network's
+        # votes alone: the shape evidence is weighed with the current camera, which must
+        # not choose the templates its own next estimate is fitted to.
+        classes, cal_classes = [], []
         class_sure = np.ones(n, bool)
         for i in range(n):
             info = self._track(int(tids[i]), frame.ts)
-            voted = info.voted_class() if is_kp[i] else None
-            # A detector that only says "vehicle" (motion) or "car" (COCO) learns the finer
-            # class from the keypoint network; bus/truck from COCO detectors stand.
-            if voted is not None and names[i] in _REFINED_NAMES:
-                classes.append(voted)
-            elif names[i] in _REFINED_NAMES:
-                classes.append("car")
-                class_sure[i] = False  # "car" until the network's votes say otherwise
-            else:
+            if names[i] not in _REFINED_NAMES:
                 classes.append(names[i])
+                cal_classes.append(names[i])
+                continue
+            voted = info.voted_class() if is_kp[i] else None
+            net = info.voted_class(shape=False) if is_kp[i] else None
+            classes.append(voted or "car")
+            cal_classes.append(net or "car")
+            class_sure[i] = net is not None  # "car" until the network's votes say otherwise
 
         # Only vehicles whose keypoints frame the same vehicle as their box, and whose
         # class (so template) is settled, teach the camera: a bus fitted as a car until
         # its votes add up would bias the size and so the focal length.
         well_seen = is_kp & class_sure & (agree >= self.config.calibration.min_box_agreement)
-        self._feed_selfcal(frame.ts, tids, classes, kp_xy, kp_score, well_seen)
+        self._feed_selfcal(frame.ts, tids, cal_classes, kp_xy, kp_score, well_seen)
+        if self.selfcal is not None:
+            self.selfcal.tick(frame.ts)
         t0 = lap("selfcal_feed", t0)
 
         camera, version = self.camera.get()
