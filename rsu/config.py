@@ -175,6 +175,12 @@ class CalibrationConfig(BaseModel):
     refine_every_s: float = Field(
         2.0, gt=0, le=600, description="Background refinement period, s."
     )
+    inline: bool | None = Field(
+        None, description="Run the self-calibration on the processing thread and refine "
+        "every refine_every_s of frame time, so a file gives the same cameras on every run "
+        "(each solve then holds up the frames). Unset: inline for a file source that is not "
+        "paced in real time, in the background for cameras and the simulator."
+    )
 
 
 class GeoConfig(BaseModel):

@@ -768,3 +768,61 @@ def test_keypoints_on_the_border_a_box_is_cut_by_are_dropped(occluded, dropped,
     assert seen
     gone = np.flatnonzero(np.isnan(seen[-1][0, :, 0])).tolist()
     assert gone == dropped
+
+
+class CountingCalibrator:
+    """Stands in for the SelfCalibrator: counts updates, and each refinement of new ones
+    publishes a new version."""
+
+    def __init__(self) -> None:
+        self.updates = 0
+        self.version = 0
+        self.published = None
+        self.refined_at: list[int] = []
+
+    @property
+    def pending(self) -> bool:
+        return self.updates > (self.refined_at[-1] if self.refined_at else 0)
+
+    def update(self, obs) -> None:
+        self.updates += 1
+
+    def refine(self) -> None:
+        self.version += 1
+        self.published = self.version
+        self.refined_at.append(self.updates)
+
+
+def test_inline_self_calibration_refines_on_frame_time() -> None:
+    from rsu.pipeline import SelfCalWorker
+
+    cal = CountingCalibrator()
+    published = []
+    worker = SelfCalWorker(cal, published.append, refine_every_s=2.0, inline=True)
+    # 10 s of frames at 10 fps, one observation each: taken at once, and a refinement
+    # every 2 s of frame time (at 2, 4, 6, 8 s after the first frame), however fast the
+    # frames are processed
+    for k in range(101):
+        worker.submit(None)  # the calibrator stand-in takes anything
+        worker.tick(TS0 + 0.1 * k)
+    assert cal.updates == 101 and worker.dropped == 0
+    assert cal.refined_at == [21, 41, 61, 81, 101]
+    assert published == [1, 2, 3, 4, 5]
+    worker.drain()  # nothing new since the last refinement: no extra one
+    assert cal.version == 5
+    worker.close()
+
+
+def test_a_file_replay_self_calibrates_inline_unless_configured() -> None:
+    cfg = validate_config({"zenoh": {"enabled": False}}, "test")
+    det = TruthDetector()
+    for replay, conf, want in [(True, None, True), (False, None, False),
+                               (True, False, False), (False, True, True)]:
+        c = cfg if conf is None else validate_config(
+            {"zenoh": {"enabled": False}, "calibration": {"inline": conf}}, "test")
+        pipe = EdgePipeline(c, image_size=(640, 360), detector=det,
+                            keypoints=TruthKeypoints(det, 0.0), replay=replay)
+        try:
+            assert pipe.selfcal.inline is want, (replay, conf)
+        finally:
+            pipe.close()

@@ -29,7 +29,9 @@ def test_video03_self_calibrates_and_gives_road_speeds(shared_data) -> None:
     cfg = validate_config({"zenoh": {"enabled": False},
                            "detector": {"spec": f"fastestdet:{model}"}}, "test")
     source = FileSource(clip, start_ts=1767225600.0)
-    pipe = EdgePipeline(cfg, image_size=(320, 240))
+    # replay=True as `rsu run` sets it for a file: the self-calibration refines inline at
+    # frame time, so the cameras do not depend on how busy the test machine is
+    pipe = EdgePipeline(cfg, image_size=(320, 240), replay=True)
     ids: set[int] = set()
     speeds: list[tuple[int, float]] = []  # (camera version, km/h)
     try:
