@@ -144,7 +144,7 @@ def test_messages_are_contract_shaped(highway_fixed) -> None:
 @pytest.mark.slow
 def test_self_calibration_from_zero_on_simulated_traffic() -> None:
     _sim, pipe, scorer, results = run_sim(
-        "highway", {"calibration": {"refine_every_s": 0.5, "observe_every_s": 0.3}},
+        "highway", {"calibration": {"refine_every_s": 0.5, "observe_every_s": 0.3, "inline": True}},
         seconds=30.0, step=3, noise_px=1.5)
     assert not results[0].objects.calibrated  # nothing known at the start
     pipe.selfcal.drain(60.0)
