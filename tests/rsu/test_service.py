@@ -91,6 +91,15 @@ def test_restart_resumes_the_persisted_camera(tmp_path, clip) -> None:
     assert first.calibrated is True and first.calib_version == 4
 
 
+@pytest.mark.parametrize("realtime", [False, True])
+def test_a_file_run_faster_than_real_time_self_calibrates_inline(tmp_path, clip,
+                                                                 realtime) -> None:
+    cfg = config(tmp_path, calibration={"mode": "self"})
+    with EdgeService(cfg, source=FileSource(clip, start_ts=1.8e9, realtime=realtime)) as svc:
+        svc.run(max_frames=2)
+        assert svc.pipeline.selfcal.inline is not realtime
+
+
 def test_key_file_rules(tmp_path) -> None:
     from rsu.errors import ConfigError
 
