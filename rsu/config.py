@@ -178,8 +178,8 @@ class CalibrationConfig(BaseModel):
     inline: bool | None = Field(
         None, description="Run the self-calibration on the processing thread and refine "
         "every refine_every_s of frame time, so a file gives the same cameras on every run "
-        "(each solve then holds up the frames). Unset: inline for a file source that is not "
-        "paced in real time, in the background for cameras and the simulator."
+        "(each solve then holds up the frames). Unset: inline for a file or simulated source "
+        "that is not paced in real time, in the background for cameras and paced sources."
     )
 
 

@@ -29,7 +29,7 @@ from rsu.errors import ConfigError, SourceError
 from rsu.messages import CalibrationMessage, Message
 from rsu.metrics import MetricsRegistry, MetricsServer
 from rsu.pipeline import DetectedFrame, EdgePipeline, FrameResult
-from rsu.sources import FileSource, Frame, SourceEvent, VideoSource, open_source
+from rsu.sources import Frame, SourceEvent, VideoSource, open_source
 from rsu.store import EdgeStore
 from rsu.transports import (
     Publisher,
@@ -331,7 +331,8 @@ class EdgeService:
         return EdgePipeline(
             self.config, image_size=(w, h), detector=self._detector, keypoints=self._keypoints,
             initial_camera=_persisted_camera(self.store), on_camera=self._on_camera,
-            replay=isinstance(self.source, FileSource) and not self.source.realtime,
+            # a file or the simulator read as fast as it goes (cameras have no such flag)
+            replay=getattr(self.source, "realtime", None) is False,
         )
 
     def stop(self) -> None:

@@ -116,7 +116,8 @@ calibration:
   refine_every_s: 2.0
   # Refine on the processing thread every refine_every_s of frame time (a file then gives
   # the same cameras on every run; each solve holds up the frames); null = inline for a
-  # file that is not paced in real time, in the background for cameras and the simulator.
+  # file or simulated source not paced in real time, in the background for cameras and
+  # paced sources (rsu demo).
   inline: null
   # Keypoint noise the solver assumes, as a fraction of each vehicle's keypoint extent
   # (floor 1.5 px); 0 = 1.5 px for every vehicle.

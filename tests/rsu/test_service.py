@@ -100,6 +100,15 @@ def test_a_file_run_faster_than_real_time_self_calibrates_inline(tmp_path, clip,
         assert svc.pipeline.selfcal.inline is not realtime
 
 
+def test_a_simulated_source_read_as_fast_as_it_goes_self_calibrates_inline(tmp_path) -> None:
+    from rsu.sim_source import SimSource
+
+    cfg = config(tmp_path, calibration={"mode": "self"})
+    with EdgeService(cfg, source=SimSource("highway", duration_s=1.0)) as svc:
+        svc.run(max_frames=2)
+        assert svc.pipeline.selfcal.inline is True
+
+
 def test_key_file_rules(tmp_path) -> None:
     from rsu.errors import ConfigError
 
