@@ -133,6 +133,7 @@ def run_demo(
         "detector": detector,
         "duration_s": duration_s,
         "score_after_s": float(score_after_s),
+        "realtime": realtime,
         "wall_s": time.monotonic() - t_start,
         "frames_processed": frames,
         "frames_skipped": source.skipped,

@@ -20,6 +20,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--score-after", type=float, default=0.0, metavar="S",
                    help="score positions, speeds and conflicts from simulated second S on "
                         "(the self-calibration settling before; default 0: all)")
+    p.add_argument("--every-frame", action="store_true",
+                   help="process every frame as fast as the machine goes instead of "
+                        "following the clock and skipping frames like a live camera: the "
+                        "same figures on every run (the self-calibration refines inline, "
+                        "at simulated time), in more or less than --duration")
     p.add_argument("--keep", metavar="DIR", help="keep the archive and edge store in DIR")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=run)
@@ -43,7 +48,8 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(f"--score-after must be within 0..duration ({args.duration:g} s), "
                        f"got {args.score_after}")
     s = run_demo(args.duration, scenario=args.scenario, seed=args.seed, workdir=args.keep,
-                 detector=args.detector, score_after_s=args.score_after)
+                 detector=args.detector, score_after_s=args.score_after,
+                 realtime=not args.every_frame)
     if args.json:
         emit_json(s)
         return 0
@@ -75,6 +81,7 @@ def run(args: argparse.Namespace) -> int:
     ]
     width = max(len(r[0]) for r in rows)
     scored = (f", scored from {s['score_after_s']:.0f} s" if s["score_after_s"] else "")
+    scored += "" if s.get("realtime", True) else ", every frame"
     sys.stdout.write(f"rsu demo: {s['scenario']}, {s['duration_s']:.0f} s of simulated traffic, "
                      f"detector {s['detector']}{scored}\n")
     for name, value in rows:

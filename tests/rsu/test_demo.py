@@ -45,3 +45,18 @@ def test_demo_default_runs_the_motion_detector() -> None:
     assert s["detector"] == "motion" and s["scenario"] == "intersection"
     assert s["frames_processed"] > 30
     assert s["objects_received"] == s["objects_sent"] > 0
+
+
+def test_demo_every_frame_is_reproducible() -> None:
+    # 20 s: the self-calibration publishes its first camera on the way (measured: version
+    # 3 from 13 vehicles, f -0.4 %), so the camera's timing is compared too
+    runs = [_demo("--duration", "20", "--every-frame", "--detector", "centernet")
+            for _ in range(2)]
+    for s in runs:
+        assert s["realtime"] is False and s["frames_skipped"] == 0, s
+        assert s["frames_processed"] == 600 and s["calibrated"], s
+        assert s["objects_received"] == s["objects_sent"] > 0
+    keys = ("frames_processed", "objects_sent", "warnings_sent", "position_rmse_m",
+            "speed_mae_kmh", "id_switches", "detection_recall", "calib_version",
+            "f_error_pct")
+    assert {k: runs[0][k] for k in keys} == {k: runs[1][k] for k in keys}
