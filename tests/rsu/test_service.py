@@ -91,6 +91,28 @@ def test_restart_resumes_the_persisted_camera(tmp_path, clip) -> None:
     assert first.calibrated is True and first.calib_version == 4
 
 
+def test_a_persisted_camera_for_another_frame_size_is_not_resumed(tmp_path, clip,
+                                                                  caplog) -> None:
+    from rsu.store import EdgeStore
+
+    other = Camera.from_pose(900.0, 12.0, math.radians(20.0), cx=640, cy=360,
+                             image_size=(1280, 720))
+    with EdgeStore(tmp_path / "edge.db") as st:
+        st.set_value("calibration", json.dumps({
+            "camera": other.to_dict(), "calib_version": 4, "info": {"n_vehicles": 60}}).encode())
+    cfg = config(tmp_path, calibration={"mode": "self"})
+    with caplog.at_level("WARNING", logger="rsu.service"), \
+            EdgeService(cfg, source=FileSource(clip, start_ts=1.8e9)) as svc:
+        svc.run(max_frames=5)
+        cam, version = svc.pipeline.camera.get()
+        first = svc._latest_objects
+    # the clip is 320x240: the 1280x720 camera is another camera's, so not calibrated...
+    assert cam is None and first.calibrated is False
+    assert "1280x720" in caplog.text and "320x240" in caplog.text
+    # ...and the versions the new camera gets continue past the old one's
+    assert version == 4
+
+
 @pytest.mark.parametrize("realtime", [False, True])
 def test_a_file_run_faster_than_real_time_self_calibrates_inline(tmp_path, clip,
                                                                  realtime) -> None:
