@@ -453,7 +453,8 @@ class EdgePipeline:
         keypoints: a :class:`keypoints.infer.KeypointPredictor`, None to build one from the
             config, or False to run without keypoints.
         image_size: (W, H) of the source, needed by the self-calibrator.
-        initial_camera: a camera to start from (e.g. persisted by an earlier run).
+        initial_camera: a camera to start from (e.g. persisted by an earlier run); one
+            for frames of another size is ignored (with a warning), its version kept.
         on_camera: called with each new calibration message (persistence).
     """
 
@@ -529,7 +530,15 @@ class EdgePipeline:
         else:
             if initial_camera is not None:
                 cam, version, info = initial_camera
-                self.camera.set(cam, version, "persisted", info)
+                if cam.image_size is not None and tuple(cam.image_size) != self.image_size:
+                    # another camera or resolution behind the same store: not this camera;
+                    # only its version is kept, so the new cameras' versions come after it
+                    log.warning("ignoring the persisted calibration (version %d): it is for "
+                                "%dx%d frames, this source gives %dx%d; self-calibrating "
+                                "from zero", version, *cam.image_size, *self.image_size)
+                    self.camera.version = version
+                else:
+                    self.camera.set(cam, version, "persisted", info)
             self.selfcal = SelfCalWorker(
                 SelfCalibrator(self.image_size, templates=dict(self.templates),
                                config=SelfCalConfig(

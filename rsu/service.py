@@ -166,29 +166,17 @@ class OutputWriter:
             f.close()
 
 
-def _persisted_camera(store: EdgeStore, image_size: tuple[int, int] | None = None
-                      ) -> tuple[Camera | None, int, dict[str, Any]] | None:
-    """(camera, version, info) a previous run persisted, or None. A camera found for
-    frames of another size (a different camera or resolution behind the same store) is not
-    this camera: it comes back as None, with a warning, and only its version is kept, so
-    the new cameras' versions continue past it."""
+def _persisted_camera(store: EdgeStore) -> tuple[Camera, int, dict[str, Any]] | None:
     raw = store.get_value(_CAL_KEY)
     if raw is None:
         return None
     try:
         doc = json.loads(raw)
         cam = Camera.from_dict(doc["camera"])
-        found = (cam, int(doc["calib_version"]), dict(doc.get("info", {})))
+        return cam, int(doc["calib_version"]), dict(doc.get("info", {}))
     except (ValueError, KeyError, TypeError) as exc:
         log.warning("ignoring unreadable persisted calibration: %s", exc)
         return None
-    if image_size is not None and cam.image_size is not None \
-            and tuple(cam.image_size) != tuple(image_size):
-        log.warning("ignoring the persisted calibration (version %d): it is for %dx%d "
-                    "frames, this source gives %dx%d; self-calibrating from zero",
-                    found[1], *cam.image_size, *image_size)
-        return None, found[1], {}
-    return found
 
 
 class EdgeService:
@@ -340,17 +328,12 @@ class EdgeService:
     # --- running ------------------------------------------------------------------------
     def _make_pipeline(self, first: Frame) -> EdgePipeline:
         h, w = first.image.shape[:2]
-        found = _persisted_camera(self.store, (w, h))
-        pipe = EdgePipeline(
+        return EdgePipeline(
             self.config, image_size=(w, h), detector=self._detector, keypoints=self._keypoints,
-            initial_camera=found if found is not None and found[0] is not None else None,
-            on_camera=self._on_camera,
+            initial_camera=_persisted_camera(self.store), on_camera=self._on_camera,
             # a file or the simulator read as fast as it goes (cameras have no such flag)
             replay=getattr(self.source, "realtime", None) is False,
         )
-        if found is not None and found[0] is None and pipe.selfcal is not None:
-            pipe.camera.version = found[1]  # uncalibrated; the next version comes after it
-        return pipe
 
     def stop(self) -> None:
         self._stop.set()

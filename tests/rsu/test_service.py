@@ -101,7 +101,7 @@ def test_a_persisted_camera_for_another_frame_size_is_not_resumed(tmp_path, clip
         st.set_value("calibration", json.dumps({
             "camera": other.to_dict(), "calib_version": 4, "info": {"n_vehicles": 60}}).encode())
     cfg = config(tmp_path, calibration={"mode": "self"})
-    with caplog.at_level("WARNING", logger="rsu.service"), \
+    with caplog.at_level("WARNING", logger="rsu.pipeline"), \
             EdgeService(cfg, source=FileSource(clip, start_ts=1.8e9)) as svc:
         svc.run(max_frames=5)
         cam, version = svc.pipeline.camera.get()
