@@ -393,8 +393,15 @@ def _half_cores() -> int:
 
 #: A box within this fraction of its longer side (2 px at least) of the image border is
 #: cut by it: the learned detector's boxes of a vehicle running out of the frame stop a
-#: few px short of the border (CenterNet: 1-14 px for a near truck 300 px long).
-BORDER_FRACTION = 0.03
+#: few px short of the border (CenterNet: 1-14 px for a near truck 300 px long, 8 px for
+#: an SUV 164 px long). 0.03 missed those: their box fixes put vehicles leaving below the
+#: picture metres too far (fixed true camera, seed 0's 60 s: position RMSE 10-20 m from
+#: the camera 1.23 → 0.70 m with 0.06).
+BORDER_FRACTION = 0.06
+#: Keypoints this near (fraction of the box's longer side, 4 px at least) an image edge
+#: that cuts their box are dropped (:func:`_at_cut_edge`; unchanged when the cut test
+#: above widened: the zone was twice the old 0.03 margin).
+EDGE_KEYPOINT_FRACTION = 0.06
 
 
 def _border_margin(boxes: np.ndarray) -> np.ndarray:
@@ -418,13 +425,14 @@ def _touches_border(boxes: np.ndarray, size: tuple[int, int]) -> np.ndarray:
 
 def _at_cut_edge(keypoints_px: np.ndarray, boxes: np.ndarray,
                  size: tuple[int, int]) -> np.ndarray:
-    """(N, 12) True where a keypoint lies within the border margin of an image edge its
-    box is cut by. The network puts the keypoints of a vehicle's part outside the frame
-    (the rear lights of a truck driving in from below) on the frame's edge, called
-    visible: the template fit then fails or, worse, holds the vehicle there."""
+    """(N, 12) True where a keypoint lies within the edge zone (``EDGE_KEYPOINT_FRACTION``)
+    of an image edge its box is cut by. The network puts the keypoints of a vehicle's part
+    outside the frame (the rear lights of a truck driving in from below) on the frame's
+    edge, called visible: the template fit then fails or, worse, holds the vehicle there."""
     w, h = size
     cut = _cut_sides(boxes, size)
-    m = 2 * _border_margin(boxes)[:, None]
+    side = np.maximum(boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1])
+    m = np.maximum(4.0, EDGE_KEYPOINT_FRACTION * side)[:, None]
     x, y = keypoints_px[..., 0], keypoints_px[..., 1]
     with np.errstate(invalid="ignore"):
         return ((cut[:, :1] & (x <= m)) | (cut[:, 1:2] & (y <= m))

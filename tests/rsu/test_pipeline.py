@@ -709,7 +709,7 @@ def test_a_box_short_of_the_border_by_a_few_percent_is_cut_and_its_edge_keypoint
         [[False, False, False, True], [False, False, False, False], [True, False, False, False]])
     np.testing.assert_array_equal(_touches_border(boxes, size), [True, False, True])
     kp = np.full((3, 12, 2), np.nan)
-    kp[0, :3] = [[900, 710], [900, 704], [900, 690]]  # margin 9 px, keypoint zone 18 px
+    kp[0, :3] = [[900, 710], [900, 704], [900, 690]]  # margin 18 px, keypoint zone 18 px
     kp[1, :2] = [[810, 305], [815, 310]]
     kp[2, :2] = [[3.0, 110.0], [20.0, 110.0]]  # zone 4 px
     edge = _at_cut_edge(kp, boxes, size)
