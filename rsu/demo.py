@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import socket
 import tempfile
 import time
@@ -50,6 +51,7 @@ def run_demo(
     keypoints: Any = None,
     detector: str | None = None,
     score_after_s: float = 0.0,
+    true_camera: bool = False,
 ) -> dict[str, Any]:
     """Run the demo and return its summary (see the module docstring).
 
@@ -61,6 +63,12 @@ def run_demo(
     ``score_after_s``: positions, speeds, identities and conflicts are scored from this
     simulated time on (the acceptance figures are "after 60 s of traffic"); the calibration
     error is the final camera's either way.
+
+    ``true_camera``: the simulator's camera as a fixed calibration instead of the
+    self-calibration (summary ``camera``: ``"true"``, else ``"self"``). The calibration
+    errors are then zero by construction, and the remaining position, speed and conflict
+    errors are the detector's, the tracker's, the keypoints' and the safety stage's alone:
+    the run beside a self-calibrated one splits the error between the camera and the rest.
     """
     if detector is None:
         detector = "motion"
@@ -95,7 +103,8 @@ def run_demo(
             "zenoh": {"enabled": True, "mode": "peer", "connect": [endpoint]},
             "storage": {"path": str(work / "edge.db")},
             "backhaul": {"url": base, "token": DEMO_TOKEN},
-            "calibration": {"refine_every_s": 2.0},
+            "calibration": (_fixed_camera(source.sim.camera) if true_camera
+                            else {"refine_every_s": 2.0}),
             "detector": {"spec": detector},
         }, "demo")
         scorer = Scorer(source.sim.camera, conflicts=list(source.sim.conflicts),
@@ -134,6 +143,7 @@ def run_demo(
         "duration_s": duration_s,
         "score_after_s": float(score_after_s),
         "realtime": realtime,
+        "camera": "true" if true_camera else "self",
         "wall_s": time.monotonic() - t_start,
         "frames_processed": frames,
         "frames_skipped": source.skipped,
@@ -150,6 +160,15 @@ def run_demo(
     if tmp is not None:
         tmp.cleanup()
     return summary
+
+
+def _fixed_camera(camera: Any) -> dict[str, Any]:
+    """The ``calibration`` config section that fixes ``camera`` (a simulator's)."""
+    pose = camera.pose()
+    return {"mode": "fixed", "fixed": {
+        "f_px": float(camera.f), "height_m": float(pose.height),
+        "tilt_deg": math.degrees(pose.tilt), "roll_deg": math.degrees(pose.roll),
+        "cx": float(camera.cx), "cy": float(camera.cy), "k1": float(camera.k1)}}
 
 
 def count_records(base: str, table: str, rsu_id: str, start: float, end: float) -> int:

@@ -25,6 +25,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "following the clock and skipping frames like a live camera: the "
                         "same figures on every run (the self-calibration refines inline, "
                         "at simulated time), in more or less than --duration")
+    p.add_argument("--true-camera", action="store_true",
+                   help="use the simulator's true camera as a fixed calibration instead of "
+                        "self-calibrating: the errors left are the detector's, tracker's, "
+                        "keypoints' and safety stage's alone (calibration errors 0)")
     p.add_argument("--keep", metavar="DIR", help="keep the archive and edge store in DIR")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=run)
@@ -49,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
                        f"got {args.score_after}")
     s = run_demo(args.duration, scenario=args.scenario, seed=args.seed, workdir=args.keep,
                  detector=args.detector, score_after_s=args.score_after,
-                 realtime=not args.every_frame)
+                 realtime=not args.every_frame, true_camera=args.true_camera)
     if args.json:
         emit_json(s)
         return 0
@@ -58,7 +62,8 @@ def run(args: argparse.Namespace) -> int:
         ("frames processed / skipped", f"{s['frames_processed']} / {s['frames_skipped']}"),
         ("wall time", _fmt(s["wall_s"], " s", 1)),
         ("calibrated (version, vehicles)",
-         f"{s['calibrated']} (v{s['calib_version']}, {s['calibration_vehicles']})"),
+         f"{s['calibrated']} (v{s['calib_version']}, {s['calibration_vehicles']})"
+         if s.get("camera") != "true" else "the simulator's true camera (--true-camera)"),
         ("focal length error", _fmt(s["f_error_pct"], " %")),
         ("camera height error", _fmt(s["height_error_pct"], " %")),
         ("tilt / roll error",

@@ -60,3 +60,20 @@ def test_demo_every_frame_is_reproducible() -> None:
             "speed_mae_kmh", "id_switches", "detection_recall", "calib_version",
             "f_error_pct")
     assert {k: runs[0][k] for k in keys} == {k: runs[1][k] for k in keys}
+
+
+def test_demo_with_the_true_camera_scores_the_stages_after_the_calibration() -> None:
+    # the self-calibration's share of the error removed: zero calibration error, and the
+    # positions of the same 20 s of traffic better than the self-calibrated run's, whose
+    # camera is from its first 13 vehicles (measured: 0.83 against 1.81 m)
+    runs = {cam: _demo("--duration", "20", "--every-frame", "--detector", "centernet",
+                       *(["--true-camera"] if cam == "true" else []))
+            for cam in ("true", "self")}
+    t, s = runs["true"], runs["self"]
+    assert t["camera"] == "true" and s["camera"] == "self"
+    assert t["calibrated"] and t["calibration_vehicles"] == 0
+    for key in ("f_error_pct", "height_error_pct", "tilt_error_deg", "roll_error_deg"):
+        assert abs(t[key]) < 1e-6, (key, t[key])
+    assert t["frames_processed"] == s["frames_processed"] == 600
+    assert t["position_rmse_m"] < s["position_rmse_m"], (t, s)
+    assert t["objects_received"] == t["objects_sent"] > 0
