@@ -97,7 +97,14 @@ class GroundKalman:
             Defaults: CV 2.0 (accelerations of a few m/s² over a second), CA 1.0.
         pos_std_m: default measurement standard deviation, m.
         init_speed_std: prior σ of each velocity component at the first fix, m/s.
-        init_accel_std: prior σ of each acceleration component (CA), m/s².
+        init_accel_std: prior σ of each acceleration component (CA), m/s², at the first
+            fix and at a restart. Small: a road user's acceleration is about zero more often
+            than not, and one that brakes shows it through the jerk noise within about two
+            seconds (its speed lags meanwhile: tests/rsu/track/test_kalman.py); with 3.0
+            the first seconds of every track fitted accelerations to the fixes' noise
+            (fixed true camera, CenterNet, 60 s of the intersection, seeds 0 / 1 / 2:
+            speed MAE 1.74 / 2.26 / 1.43 → 1.65 / 2.01 / 1.34 km/h with 0.3, positions
+            within 1.3 %, conflicts found 12 / 24 / 23 → 12 / 25 / 22).
         gate: innovation gate, in σ of the innovation (None = off). A measurement whose
             Mahalanobis distance d from the prediction exceeds ``gate`` has its covariance
             inflated by d / gate (a Huber weight on the innovation): an outlier fix pulls
@@ -112,7 +119,7 @@ class GroundKalman:
         q: float | None = None,
         pos_std_m: float = 0.3,
         init_speed_std: float = 15.0,
-        init_accel_std: float = 3.0,
+        init_accel_std: float = 0.3,
         gate: float | None = None,
         reset_after_s: float | None = None,
     ) -> None:

@@ -244,3 +244,37 @@ def test_hold_still_lets_a_starting_vehicle_go() -> None:
         tk = t0 + k / FPS
         s = kf.update(tk, (0.5 * 2.0 * (tk - t0) ** 2, 0.0), 0.3)
     assert s.speed_mps == pytest.approx(2.0 * (49 / FPS), abs=0.6)
+
+
+def test_a_small_acceleration_prior_settles_a_new_tracks_speed_sooner() -> None:
+    """The first two seconds of 200 tracks at 30 fps (0.3 m fixes): one cruising at 10 m/s,
+    one braking at 3 m/s² from 12 m/s. With the default prior (0.3 m/s²) the cruiser's
+    speed error in its second second is well below the one with the old 3.0 m/s²
+    (measured 0.25 against 0.34 m/s). The braking car pays for it while the jerk noise
+    brings its deceleration in (0.58 against 0.33 m/s in its second second), and has
+    caught up by the end of it (0.26 against 0.24 m/s): asserted within 0.25 m/s."""
+    fps, n = 30.0, 60
+    t = np.arange(n) / fps
+    rng = np.random.default_rng(7)
+    cases = {"cruise": (10.0, 0.0), "brake": (12.0, -3.0)}
+    late = t >= 1.0
+
+    def errors(accel_std: float | None, v0: float, a: float) -> tuple[float, float]:
+        second, last = [], []
+        for _ in range(200):
+            x = v0 * t + 0.5 * a * t**2
+            z = np.column_stack([x, np.zeros(n)]) + rng.normal(0, 0.3, (n, 2))
+            kw = {} if accel_std is None else {"init_accel_std": accel_std}
+            f = GroundKalman("ca", **kw)
+            err = np.array([abs(f.update(tk, zk, 0.3).speed_mps - (v0 + a * tk))
+                            for tk, zk in zip(t, z, strict=True)])
+            second.append(err[late].mean())
+            last.append(err[-5:].mean())
+        return float(np.mean(second)), float(np.mean(last))
+
+    new_cruise, _ = errors(None, *cases["cruise"])
+    old_cruise, _ = errors(3.0, *cases["cruise"])
+    assert new_cruise < 0.8 * old_cruise, (new_cruise, old_cruise)
+    _, new_brake = errors(None, *cases["brake"])
+    _, old_brake = errors(3.0, *cases["brake"])
+    assert new_brake < old_brake + 0.25, (new_brake, old_brake)
