@@ -83,6 +83,14 @@ _CLASS_FIT_WEIGHT = 0.25
 _CLASS_FIT_CAP = 6.0
 _CLASS_FIT_CHECKS = 2
 _CLASS_SHARE_FLOOR = 0.02
+#: σ of a template fit's heading as a measurement of the direction of travel, rad
+#: (GroundKalman.align_with_body after each keypoint fix of a moving vehicle). Fixed true
+#: camera, CenterNet, 60 s of the intersection, seeds 0 / 1 / 2, against none: heading
+#: MAE above 3 m/s 7.4 → 6.8° (seed 0, σ 5°); with 10°: speed MAE 1.65 / 2.01 / 1.34 →
+#: 1.61 / 1.99 / 1.32 km/h, positions 1.061 / 1.064 / 0.969 → 1.046 / 1.077 / 0.966 m,
+#: conflicts found 12 / 25 / 22 → 12 / 25 / 23 from 203 → 189 warned pairs (precision
+#: 0.35 / 0.60 / 0.47 → 0.32 / 0.61 / 0.49); 2.5° and 5° cost positions. None: off.
+_BODY_HEADING_STD: float | None = math.radians(10.0)
 #: A track's heading is remembered (and used as the localisation prior) while its filter
 #: moves at least this fast (m/s) with at most this heading σ (rad).
 _HEADING_MIN_SPEED = 3.0
@@ -733,6 +741,7 @@ class EdgePipeline:
         ground = np.full((n, 2), np.nan)
         pos_std = np.full(n, np.nan)
         pos_cov: dict[int, np.ndarray] = {}  # row → (2, 2) m², for the Kalman filters
+        body = np.full(n, np.nan)  # the template fit's heading (keypoint fixes), rad
         if camera is not None and n:
             # The heading a track last showed while clearly moving: a car stopped at a
             # light keeps it, where its filter's velocity heading is noise.
@@ -747,6 +756,7 @@ class EdgePipeline:
                                templates=dict(self.templates))
                 ground[veh] = loc.xy
                 pos_std[veh] = loc.pos_std
+                body[veh[loc.from_keypoints]] = loc.heading[loc.from_keypoints]
                 if loc.cov is not None:
                     pos_cov.update(zip(veh.tolist(), loc.cov, strict=True))
                 # A box cut by the image border says nothing about where the vehicle
@@ -789,6 +799,10 @@ class EdgePipeline:
                         frame.ts, ground[i], float(pos_std[i]) if meas is None else meas)
                     if still and isinstance(info.motion, GroundKalman):
                         info.state = info.motion.hold_still()
+                    elif (_BODY_HEADING_STD is not None and np.isfinite(body[i])
+                          and isinstance(info.motion, GroundKalman)):
+                        info.state = info.motion.align_with_body(float(body[i]),
+                                                                 _BODY_HEADING_STD)
                 except Exception as exc:  # a filter must never take the frame down
                     log.warning("ground filter of track %d failed: %s", tids[i], exc)
                 info.last_fix_t = frame.ts

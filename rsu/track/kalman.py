@@ -291,6 +291,39 @@ class GroundKalman:
         self.x = x
         return self.state()
 
+    def align_with_body(self, heading_rad: float, std_rad: float,
+                        min_speed_mps: float = 2.0,
+                        max_slip_rad: float = math.radians(30.0)) -> GroundState:
+        """Fuse "no velocity across the body axis" at the current time: a vehicle moves
+        along its length (no side slip at road speeds), and the template fit measures that
+        axis (``heading_rad``, either direction) with σ ``std_rad``. The velocity's
+        direction then comes from the fit's heading as well as from the fixes' track.
+        Skipped below ``min_speed_mps`` (the direction of a crawl is noise anyway) and
+        when the filter's heading is more than ``max_slip_rad`` off the axis (a fit that
+        flipped the vehicle sideways, or a track that just took over another road user)."""
+        if self.x is None or self.P is None:
+            raise InputError("GroundKalman.align_with_body before the first update")
+        if not (std_rad > 0 and math.isfinite(heading_rad)):
+            raise InputError(f"align_with_body: bad heading {heading_rad} / σ {std_rad}")
+        vx, vy = float(self.x[2]), float(self.x[3])
+        speed = math.hypot(vx, vy)
+        if speed < min_speed_mps:
+            return self.state()
+        c, s_ = math.cos(heading_rad), math.sin(heading_rad)
+        slip = math.asin(min(1.0, abs(-s_ * vx + c * vy) / speed))
+        if slip > max_slip_rad:
+            return self.state()
+        h = np.zeros((1, self.n))
+        h[0, 2], h[0, 3] = -s_, c
+        r = np.array([[(speed * std_rad) ** 2 + 0.05**2]])
+        p = self.P
+        sm = h @ p @ h.T + r
+        k = (p @ h.T) / sm[0, 0]
+        self.x = self.x - (k @ (h @ self.x)).reshape(-1)
+        ikh = self._eye - k @ h
+        self.P = ikh @ p @ ikh.T + k @ r @ k.T
+        return self.state()
+
     def state(self) -> GroundState:
         """Current estimate with derived speed, heading and acceleration."""
         if self.x is None or self.P is None or self.t is None:

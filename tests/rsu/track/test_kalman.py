@@ -278,3 +278,58 @@ def test_a_small_acceleration_prior_settles_a_new_tracks_speed_sooner() -> None:
     _, new_brake = errors(None, *cases["brake"])
     _, old_brake = errors(3.0, *cases["brake"])
     assert new_brake < old_brake + 0.25, (new_brake, old_brake)
+
+
+def _moving_filter(vx: float, vy: float) -> GroundKalman:
+    """A CA filter that has tracked a vehicle at velocity (vx, vy) m/s for 2 s (25 fps,
+    exact fixes)."""
+    f = GroundKalman("ca")
+    for k in range(50):
+        t = k / 25.0
+        f.update(t, (vx * t, vy * t), 0.3)
+    return f
+
+
+def test_the_body_axis_steadies_the_direction_of_travel() -> None:
+    """50 vehicles at 10 m/s along +x for 3 s (25 fps, 0.5 m fixes): with a template
+    fit's heading (σ 5°, drawn either way round: a fit may see the vehicle from behind)
+    fused every frame the heading error after the first second is well below the fixes'
+    alone (measured 1.18° against 1.79°), and the speed no worse (0.314 against 0.308
+    m/s)."""
+    rng = np.random.default_rng(3)
+    t = np.arange(75) / 25.0
+    late = t >= 1.0
+    err = {False: [], True: []}
+    spd = {False: [], True: []}
+    for _ in range(50):
+        z = np.column_stack([10.0 * t, np.zeros_like(t)]) + rng.normal(0, 0.5, (75, 2))
+        axis = rng.normal(0, math.radians(5.0), 75) + np.pi * rng.integers(0, 2, 75)
+        for body in (False, True):
+            f = GroundKalman("ca")
+            h, v = [], []
+            for k in range(75):
+                s = f.update(t[k], z[k], 0.5)
+                if body:
+                    s = f.align_with_body(float(axis[k]), math.radians(10.0))
+                h.append(abs(s.heading_rad))
+                v.append(abs(s.speed_mps - 10.0))
+            err[body].append(np.mean(np.array(h)[late]))
+            spd[body].append(np.mean(np.array(v)[late]))
+    assert np.mean(err[True]) < 0.75 * np.mean(err[False]), (np.mean(err[True]),
+                                                           np.mean(err[False]))
+    assert np.mean(spd[True]) < np.mean(spd[False]) + 0.02
+
+
+def test_the_body_axis_is_ignored_for_a_crawl_or_a_fit_at_right_angles() -> None:
+    slow = _moving_filter(1.0, 0.3)
+    s0 = slow.state()
+    s1 = slow.align_with_body(0.0, math.radians(10.0))
+    assert (s1.x, s1.y, s1.vx, s1.vy) == (s0.x, s0.y, s0.vx, s0.vy)  # below 2 m/s
+    fast = _moving_filter(10.0, 0.0)
+    f0 = fast.state()
+    f1 = fast.align_with_body(math.radians(60.0), math.radians(10.0))  # 60° of slip
+    assert (f1.vx, f1.vy) == (f0.vx, f0.vy)
+    with pytest.raises(InputError):
+        fast.align_with_body(float("nan"), 0.1)
+    with pytest.raises(InputError):
+        GroundKalman("ca").align_with_body(0.0, 0.1)
