@@ -84,7 +84,8 @@ _CLASS_FIT_CAP = 6.0
 _CLASS_FIT_CHECKS = 2
 _CLASS_SHARE_FLOOR = 0.02
 #: σ of a template fit's heading as a measurement of the direction of travel, rad
-#: (GroundKalman.align_with_body after each keypoint fix of a moving vehicle). Fixed true
+#: (GroundKalman.align_with_body after each keypoint fix of a moving vehicle; the cv and
+#: ca filters, not imm or the seed-003 baseline). Fixed true
 #: camera, CenterNet, 60 s of the intersection, seeds 0 / 1 / 2, against none: heading
 #: MAE above 3 m/s 7.4 → 6.8° (seed 0, σ 5°); with 10°: speed MAE 1.65 / 2.01 / 1.34 →
 #: 1.61 / 1.99 / 1.32 km/h, positions 1.061 / 1.064 / 0.969 → 1.046 / 1.077 / 0.966 m,
