@@ -9,6 +9,7 @@ a typo or an out-of-range value fails at start-up with a message naming the fiel
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any, Literal
 
@@ -135,6 +136,16 @@ class FixedCamera(BaseModel):
     cx: float | None = Field(None, description="Principal point x, px (image centre if unset).")
     cy: float | None = Field(None, description="Principal point y, px (image centre if unset).")
     k1: float = Field(0.0, ge=-1e-4, le=1e-4, description="Tsai radial distortion, 1/px^2.")
+
+
+def fixed_calibration(camera: Any) -> dict[str, Any]:
+    """The ``calibration`` config section that fixes ``camera`` (a
+    :class:`calibration.camera.Camera`, e.g. a simulator's true one)."""
+    pose = camera.pose()
+    return {"mode": "fixed", "fixed": {
+        "f_px": float(camera.f), "height_m": float(pose.height),
+        "tilt_deg": math.degrees(pose.tilt), "roll_deg": math.degrees(pose.roll),
+        "cx": float(camera.cx), "cy": float(camera.cy), "k1": float(camera.k1)}}
 
 
 class CalibrationConfig(BaseModel):

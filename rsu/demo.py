@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import socket
 import tempfile
 import time
@@ -20,7 +19,7 @@ import urllib.request
 from pathlib import Path
 from typing import Any
 
-from rsu.config import RsuConfig, validate_config
+from rsu.config import RsuConfig, fixed_calibration, validate_config
 from rsu.evaluate import Scorer
 from rsu.service import EdgeService
 from rsu.sim_source import SimSource
@@ -103,7 +102,7 @@ def run_demo(
             "zenoh": {"enabled": True, "mode": "peer", "connect": [endpoint]},
             "storage": {"path": str(work / "edge.db")},
             "backhaul": {"url": base, "token": DEMO_TOKEN},
-            "calibration": (_fixed_camera(source.sim.camera) if true_camera
+            "calibration": (fixed_calibration(source.sim.camera) if true_camera
                             else {"refine_every_s": 2.0}),
             "detector": {"spec": detector},
         }, "demo")
@@ -160,15 +159,6 @@ def run_demo(
     if tmp is not None:
         tmp.cleanup()
     return summary
-
-
-def _fixed_camera(camera: Any) -> dict[str, Any]:
-    """The ``calibration`` config section that fixes ``camera`` (a simulator's)."""
-    pose = camera.pose()
-    return {"mode": "fixed", "fixed": {
-        "f_px": float(camera.f), "height_m": float(pose.height),
-        "tilt_deg": math.degrees(pose.tilt), "roll_deg": math.degrees(pose.roll),
-        "cx": float(camera.cx), "cy": float(camera.cy), "k1": float(camera.k1)}}
 
 
 def count_records(base: str, table: str, rsu_id: str, start: float, end: float) -> int:

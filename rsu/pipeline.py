@@ -413,10 +413,12 @@ BORDER_FRACTION = 0.06
 EDGE_KEYPOINT_FRACTION = 0.06
 
 
-def _border_margin(boxes: np.ndarray) -> np.ndarray:
-    """(N,) px: how near the image border a box (N, 4) must come to count as cut by it."""
+def _border_margin(boxes: np.ndarray, fraction: float = BORDER_FRACTION,
+                   floor_px: float = 2.0) -> np.ndarray:
+    """(N,) px: how near the image border a box (N, 4) must come to count as cut by it
+    (``fraction`` of its longer side, ``floor_px`` at least)."""
     side = np.maximum(boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1])
-    return np.maximum(2.0, BORDER_FRACTION * side)
+    return np.maximum(floor_px, fraction * side)
 
 
 def _cut_sides(boxes: np.ndarray, size: tuple[int, int]) -> np.ndarray:
@@ -440,8 +442,7 @@ def _at_cut_edge(keypoints_px: np.ndarray, boxes: np.ndarray,
     edge, called visible: the template fit then fails or, worse, holds the vehicle there."""
     w, h = size
     cut = _cut_sides(boxes, size)
-    side = np.maximum(boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1])
-    m = np.maximum(4.0, EDGE_KEYPOINT_FRACTION * side)[:, None]
+    m = _border_margin(boxes, EDGE_KEYPOINT_FRACTION, 4.0)[:, None]
     x, y = keypoints_px[..., 0], keypoints_px[..., 1]
     with np.errstate(invalid="ignore"):
         return ((cut[:, :1] & (x <= m)) | (cut[:, 1:2] & (y <= m))

@@ -116,20 +116,17 @@ def _overrides(items: list[str]) -> dict[str, dict[str, Any]]:
 def _pipeline(path: Path, spec: str, camera: Any,
               overrides: dict[str, dict[str, Any]] | None = None,
               realtime: bool = False) -> dict[str, Any]:
-    from rsu.config import validate_config
+    from rsu.config import fixed_calibration, validate_config
     from rsu.service import EdgeService
     from rsu.sources import FileSource
 
     rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     rx.bind(("127.0.0.1", 0))
     rx.setblocking(False)
-    pose = camera.pose()
     with tempfile.TemporaryDirectory(prefix="rsu-bench-") as tmp:
         doc: dict[str, Any] = {
             "detector": {"spec": spec},
-            "calibration": {"mode": "fixed", "fixed": {
-                "f_px": camera.f, "height_m": pose.height, "tilt_deg": math.degrees(pose.tilt),
-                "roll_deg": math.degrees(pose.roll), "cx": camera.cx, "cy": camera.cy}},
+            "calibration": fixed_calibration(camera),
             "zenoh": {"enabled": False},
             "udp": {"targets": [{"host": "127.0.0.1", "port": rx.getsockname()[1]}]},
             "storage": {"path": str(Path(tmp) / "edge.db"), "snapshot_every_s": 0},

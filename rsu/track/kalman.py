@@ -282,13 +282,17 @@ class GroundKalman:
         h = np.zeros((m, self.n))
         h[:, 2:] = np.eye(m)
         r = np.diag([speed_std**2] * 2 + [accel_std**2] * (m - 2))
-        x, p = self.x, self.P
+        return self._fuse_zero(h, r)
+
+    def _fuse_zero(self, h: np.ndarray, r: np.ndarray) -> GroundState:
+        """Fuse the pseudo-measurement ``h x = 0`` with covariance ``r`` (Joseph form)."""
+        assert self.x is not None and self.P is not None
+        p = self.P
         s = h @ p @ h.T + r
         k = np.linalg.solve(s, h @ p).T  # P Hᵀ S⁻¹ (S symmetric)
-        x = x - k @ (h @ x)
+        self.x = self.x - k @ (h @ self.x)
         ikh = self._eye - k @ h
         self.P = ikh @ p @ ikh.T + k @ r @ k.T
-        self.x = x
         return self.state()
 
     def align_with_body(self, heading_rad: float, std_rad: float,
@@ -315,14 +319,7 @@ class GroundKalman:
             return self.state()
         h = np.zeros((1, self.n))
         h[0, 2], h[0, 3] = -s_, c
-        r = np.array([[(speed * std_rad) ** 2 + 0.05**2]])
-        p = self.P
-        sm = h @ p @ h.T + r
-        k = (p @ h.T) / sm[0, 0]
-        self.x = self.x - (k @ (h @ self.x)).reshape(-1)
-        ikh = self._eye - k @ h
-        self.P = ikh @ p @ ikh.T + k @ r @ k.T
-        return self.state()
+        return self._fuse_zero(h, np.array([[(speed * std_rad) ** 2 + 0.05**2]]))
 
     def state(self) -> GroundState:
         """Current estimate with derived speed, heading and acceleration."""
