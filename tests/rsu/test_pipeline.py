@@ -718,6 +718,22 @@ def test_a_box_short_of_the_border_by_a_few_percent_is_cut_and_its_edge_keypoint
     assert edge[2, :2].tolist() == [True, False]
 
 
+def test_an_suv_box_stopping_8_px_short_of_the_bottom_is_cut() -> None:
+    """CenterNet's box of an SUV leaving below the picture (164 px long) stops 8 px short
+    of the border: cut (a margin of 6 % of the box, 9.8 px; 3 % gave 4.9 px and a box
+    fix metres too far), while its keypoints' edge zone stays 9.8 px wide."""
+    from rsu.pipeline import _at_cut_edge, _touches_border
+
+    size = (1280, 720)
+    boxes = np.array([[865.0, 613.0, 1029.0, 712.0],   # 8 px short: cut
+                      [865.0, 603.0, 1029.0, 702.0]])  # 18 px short: whole
+    np.testing.assert_array_equal(_touches_border(boxes, size), [True, False])
+    kp = np.full((2, 12, 2), np.nan)
+    kp[0, :2] = [[900, 711], [900, 709]]  # 9 and 11 px from the bottom edge
+    edge = _at_cut_edge(kp, boxes, size)
+    assert edge[0, :2].tolist() == [True, False] and not edge[1].any()
+
+
 class EdgeScene:
     """One truck running out of the bottom of the frame, its box 8 px short of the border;
     keypoint 0 on the frame's edge called visible (score 0.9), keypoint 1 there called
