@@ -247,6 +247,15 @@ class TrackingConfig(BaseModel):
         "pixels) stayed within this over still_window_s stands still: its ground filter "
         "gets a zero-velocity update, so position jitter makes no speed (None: off).",
     )
+    still_patch: float | None = Field(
+        1.5, gt=0, le=10, description="Standing still by appearance as well: the "
+        "grey-level patch under the place of a track's box a still window ago, phase-"
+        "correlated with the same place now, shows a shift of at most this many image "
+        "pixels (a learned detector's box of a stopped vehicle can jump between two "
+        "shapes; its pixels do not). Fixed true camera, CenterNet, 60 s of the demo, "
+        "seeds 0 / 1 / 2: speed MAE 1.61 / 1.99 / 1.32 → 1.49 / 1.83 / 1.16 km/h. "
+        "None: the box test alone.",
+    )
     filter_reset_s: float | None = Field(
         0.5, ge=0, le=10, description="A ground filter whose fixes have all lain outside "
         "its innovation gate for this long starts again at the latest fix: a track that "

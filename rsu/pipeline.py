@@ -24,6 +24,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
+import cv2
 import numpy as np
 
 from calibration.camera import Camera
@@ -55,6 +56,7 @@ from rsu.safety.engine import SafetyEngine
 from rsu.safety.state import ROAD_USER_CLASSES, RoadUsers
 from rsu.sources import Frame
 from rsu.track import ByteTracker, GroundKalman, GroundState, create_motion_filter
+from rsu.track.still import PatchStillness
 
 log = logging.getLogger(__name__)
 
@@ -99,6 +101,10 @@ _HEADING_MAX_STD = math.radians(10.0)
 #: A track without a ground fix in a frame reports its filter's prediction for this long
 #: after its last fix, s.
 _COAST_S = 0.5
+#: The appearance test of standing still (``tracking.still_patch``) is skipped for a track
+#: whose filter moves faster than this, m/s (a stopped vehicle's noisy filter rarely
+#: does; the correlation costs 0.1 ms a track).
+_PATCH_TEST_MAX_SPEED = 4.0
 #: Innovation gate of the per-track Kalman filters, σ.
 _FILTER_GATE = 3.0
 
@@ -271,6 +277,8 @@ class TrackInfo:
     #: (t, u, v) of the box's bottom-centre in stabilised pixels over the still window
     #: (bounded by time in :meth:`standing_still`, whatever the frame rate)
     foot: deque[tuple[float, float, float]] = field(default_factory=deque)
+    #: the appearance test of standing still (``tracking.still_patch``), made on first use
+    patch: PatchStillness | None = None
 
     def standing_still(self, t: float, u: float, v: float, window_s: float,
                        tol_px: float, inlier_fraction: float = 1.0) -> bool:
@@ -703,6 +711,7 @@ class EdgePipeline:
             kp_xy[hidden] = np.nan
             kp_score[hidden] = 0.0
         t0 = lap("keypoints", t0)
+        raw_boxes = boxes
         if to_ref is not None and n:
             boxes = np.column_stack([apply_transform(boxes[:, :2], to_ref),
                                      apply_transform(boxes[:, 2:], to_ref)])
@@ -787,6 +796,9 @@ class EdgePipeline:
 
         states: list[GroundState | None] = []
         tcfg = self.config.tracking
+        gray = None
+        if tcfg.still_patch is not None and n:
+            gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
         for i in range(n):
             info = self.tracks[int(tids[i])]
             # Standing still in the image: the ground fixes' jitter (metres at 50 m) must
@@ -794,6 +806,15 @@ class EdgePipeline:
             still = tcfg.still_px is not None and info.standing_still(
                 frame.ts, float(boxes[i, 0] + boxes[i, 2]) / 2, float(boxes[i, 3]),
                 tcfg.still_window_s, tcfg.still_px, tcfg.still_inlier_fraction)
+            if gray is not None:
+                # ... or by the pixels under its box, whatever its box does
+                if info.patch is None:
+                    info.patch = PatchStillness(window_s=tcfg.still_window_s,
+                                                tol_px=float(tcfg.still_patch))
+                fast = (info.state is not None
+                        and info.state.speed_mps > _PATCH_TEST_MAX_SPEED)
+                still = info.patch.observe(frame.ts, gray, raw_boxes[i], to_ref,
+                                           compare=not (still or fast)) or still
             if np.all(np.isfinite(ground[i])):
                 try:
                     meas = pos_cov.get(i) if isinstance(info.motion, GroundKalman) else None

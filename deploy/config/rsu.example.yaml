@@ -183,6 +183,11 @@ tracking:
   # of their median (a box the detector shifts for a frame or two does not make a parked
   # vehicle move); 1 = all of them within still_px of each other.
   still_inlier_fraction: 0.8
+  # ... or stands still by its pixels: the grey-level patch under the place of its box a
+  # still window ago, phase-correlated with the same place now, shifted by at most this
+  # many image pixels (a learned detector's box of a stopped vehicle can jump between
+  # two shapes; its pixels do not). null = the box test alone.
+  still_patch: 1.5
   # A ground filter whose fixes have all been outside its innovation gate for this long
   # starts again at the latest fix (a track that took over another road user would only
   # creep towards it, metres off for seconds); null = off.

@@ -584,7 +584,7 @@ def test_a_box_that_stands_still_makes_no_speed(still_px) -> None:
     cam = Camera.from_pose(800.0, 8.0, math.radians(8), cx=320, cy=240, image_size=(640, 480))
     cfg = validate_config({
         **fixed_camera(cam), "zenoh": {"enabled": False}, "keypoints": {"enabled": False},
-        "tracking": {"still_px": still_px}}, "test")
+        "tracking": {"still_px": still_px, "still_patch": None}}, "test")
     pipe = EdgePipeline(cfg, image_size=(640, 480), detector=JitterDetector(1.5))
     img = np.zeros((480, 640, 3), np.uint8)
     speeds: dict[int, list[float]] = {}
@@ -599,6 +599,48 @@ def test_a_box_that_stands_still_makes_no_speed(still_px) -> None:
     else:
         assert np.mean(parked) < 0.02
     assert np.mean(driving) > 3.0  # a moving box is never held (measured 4.9 m/s)
+
+
+class JumpDetector(JitterDetector):
+    """The parked car's box bottom jumps 6 px every other frame (a learned detector's two
+    forms of one stopped vehicle's box); the driving car as in :class:`JitterDetector`."""
+
+    def detect(self, image):
+        dets = super().detect(image)
+        xyxy = np.asarray(dets.xyxy, float).copy()
+        xyxy[0] = [300.0, 200.0, 330.0, 220.0 + 6.0 * (self.k % 2)]
+        return Detections(xyxy, dets.confidence, dets.class_id)
+
+
+@pytest.mark.parametrize("still_patch", [None, 1.5])
+def test_a_parked_car_whose_box_jumps_stands_still_by_its_pixels(still_patch) -> None:
+    from calibration.camera import Camera
+
+    cam = Camera.from_pose(800.0, 8.0, math.radians(8), cx=320, cy=240, image_size=(640, 480))
+    cfg = validate_config({
+        **fixed_camera(cam), "zenoh": {"enabled": False}, "keypoints": {"enabled": False},
+        "tracking": {"still_patch": still_patch}}, "test")
+    pipe = EdgePipeline(cfg, image_size=(640, 480), detector=JumpDetector(0.0))
+    rng = np.random.default_rng(1)
+    road = np.full((480, 640, 3), 90, np.uint8)
+    road[195:230, 295:335] = rng.integers(0, 255, (35, 40, 1), np.uint8)  # the parked car
+    texture = rng.integers(0, 255, (40, 50, 1), np.uint8)
+    speeds: dict[int, list[float]] = {}
+    for k in range(100):
+        img = road.copy()
+        x = 100 + 4 * k
+        if x + 50 <= 640:
+            img[260:300, x:x + 50] = texture  # the driving car, drawn where its box is
+        res = pipe.process(Frame(img, TS0 + k / 25.0, k))
+        if k >= 50:
+            for o in res.objects.objects:
+                speeds.setdefault(int(o.id), []).append(o.speed_mps)
+    parked = min(speeds.values(), key=np.mean)
+    if still_patch is None:
+        assert np.mean(parked) > 0.2  # the box test fails on the jumps: speed from noise
+    else:
+        assert np.mean(parked) < 0.02
+    assert max(np.mean(v) for v in speeds.values()) > 3.0  # the driving car still drives
 
 
 def test_standing_still_needs_a_full_window_without_gaps() -> None:
