@@ -256,6 +256,17 @@ class TrackingConfig(BaseModel):
         "seeds 0 / 1 / 2: speed MAE 1.61 / 1.99 / 1.32 → 1.49 / 1.83 / 1.16 km/h. "
         "None: the box test alone.",
     )
+    patch_velocity_max_mps: float | None = Field(
+        6.0, gt=0, le=100, description="A track slower than this (m/s) also gets the "
+        "velocity its picture shows: the image displacement of the texture under its box "
+        "over the last 0.4 s (phase correlation at the box's place moved by the box's "
+        "own displacement, so the box's jitter is measured out), carried to the ground "
+        "through the plane at 0.45 of the vehicle's height and fused into its ground "
+        "filter as a velocity measurement (tracks at least 1 s old, boxes up to 160 px "
+        "and not cut by the image border). Above a few m/s that plane's height, a "
+        "guess, biases the speed more than the fixes' noise costs: on every vehicle, "
+        "seed 0's 10-30 m/s samples went 1.76 → 2.21 km/h. None: off.",
+    )
     filter_reset_s: float | None = Field(
         0.5, ge=0, le=10, description="A ground filter whose fixes have all lain outside "
         "its innovation gate for this long starts again at the latest fix: a track that "

@@ -105,6 +105,25 @@ _COAST_S = 0.5
 #: whose filter moves faster than this, m/s (a stopped vehicle's noisy filter rarely
 #: does; the correlation costs 0.1 ms a track).
 _PATCH_TEST_MAX_SPEED = 4.0
+#: The picture's velocity (``tracking.patch_velocity_max_mps``): the image displacement of
+#: a vehicle's texture over this span, s ...
+_PATCH_VELOCITY_LAG_S = 0.4
+#: ... carried to the ground through the plane at this share of the vehicle's height
+#: (the texture's edges spread over the body; the box's centre is about half-way up) ...
+_PATCH_VELOCITY_HEIGHT = 0.45
+#: ... measured to this σ per axis and end, px (phase correlation of a still patch: 0.1-0.3),
+#: with a further σ of this share of the speed for the plane's height being a guess.
+_PATCH_VELOCITY_PX_STD = 0.3
+_PATCH_VELOCITY_REL = 0.05
+#: ... and only for boxes up to this size, px (longer side): a near vehicle's picture
+#: changes scale as it moves, and the box's centre drifts over it (without this limit a
+#: bus pulling away below the camera, seed 1, kept a speed of 0-0.6 m/s at 4-5.5 m/s and
+#: ended 12 m off); its keypoint fixes are precise anyway.
+_PATCH_VELOCITY_MAX_BOX_PX = 160.0
+#: ... and only for tracks this old, s: a young filter's wide covariance takes any reading,
+#: and on the real clip (320×240, FastestDet) young tracks' readings pulled the speeds'
+#: 10th percentile from 41 to 31 km/h.
+_PATCH_VELOCITY_MIN_AGE_S = 1.0
 #: Innovation gate of the per-track Kalman filters, σ.
 _FILTER_GATE = 3.0
 
@@ -797,8 +816,11 @@ class EdgePipeline:
         states: list[GroundState | None] = []
         tcfg = self.config.tracking
         gray = None
-        if tcfg.still_patch is not None and n:
+        if (tcfg.still_patch is not None or tcfg.patch_velocity_max_mps is not None) and n:
             gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+        # A box cut by the image border shows part of its vehicle: the part changes as the
+        # vehicle moves, and the box's centre is not the picture's
+        cut_rows = _touches_border(raw_boxes, self.image_size) if n else np.zeros(0, bool)
         for i in range(n):
             info = self.tracks[int(tids[i])]
             # Standing still in the image: the ground fixes' jitter (metres at 50 m) must
@@ -807,14 +829,16 @@ class EdgePipeline:
                 frame.ts, float(boxes[i, 0] + boxes[i, 2]) / 2, float(boxes[i, 3]),
                 tcfg.still_window_s, tcfg.still_px, tcfg.still_inlier_fraction)
             if gray is not None:
-                # ... or by the pixels under its box, whatever its box does
+                # ... or by the pixels under its box, whatever its box does (the
+                # snapshots also serve the picture's velocity below)
                 if info.patch is None:
                     info.patch = PatchStillness(window_s=tcfg.still_window_s,
-                                                tol_px=float(tcfg.still_patch))
+                                                tol_px=tcfg.still_patch or 1.0)
                 fast = (info.state is not None
                         and info.state.speed_mps > _PATCH_TEST_MAX_SPEED)
+                compare = tcfg.still_patch is not None and not (still or fast)
                 still = info.patch.observe(frame.ts, gray, raw_boxes[i], to_ref,
-                                           compare=not (still or fast)) or still
+                                           compare=compare) or still
             if np.all(np.isfinite(ground[i])):
                 try:
                     meas = pos_cov.get(i) if isinstance(info.motion, GroundKalman) else None
@@ -822,10 +846,22 @@ class EdgePipeline:
                         frame.ts, ground[i], float(pos_std[i]) if meas is None else meas)
                     if still and isinstance(info.motion, GroundKalman):
                         info.state = info.motion.hold_still()
-                    elif (_BODY_HEADING_STD is not None and np.isfinite(body[i])
-                          and isinstance(info.motion, GroundKalman)):
-                        info.state = info.motion.align_with_body(float(body[i]),
-                                                                 _BODY_HEADING_STD)
+                    else:
+                        if (_BODY_HEADING_STD is not None and np.isfinite(body[i])
+                                and isinstance(info.motion, GroundKalman)):
+                            info.state = info.motion.align_with_body(float(body[i]),
+                                                                     _BODY_HEADING_STD)
+                        if (tcfg.patch_velocity_max_mps is not None and gray is not None
+                                and camera is not None and not cut_rows[i]
+                                and max(raw_boxes[i, 2] - raw_boxes[i, 0],
+                                        raw_boxes[i, 3] - raw_boxes[i, 1])
+                                <= _PATCH_VELOCITY_MAX_BOX_PX
+                                and frame.ts - info.first_t >= _PATCH_VELOCITY_MIN_AGE_S
+                                and isinstance(info.motion, GroundKalman)
+                                and info.state is not None
+                                and info.state.speed_mps < tcfg.patch_velocity_max_mps):
+                            self._patch_velocity(info, frame.ts, gray, raw_boxes[i], to_ref,
+                                                 camera)
                 except Exception as exc:  # a filter must never take the frame down
                     log.warning("ground filter of track %d failed: %s", tids[i], exc)
                 info.last_fix_t = frame.ts
@@ -924,6 +960,28 @@ class EdgePipeline:
             crop[rows] = hb[rows]
             kps = replace(kps, **merged)
         return kps, crop
+
+    def _patch_velocity(self, info: TrackInfo, t: float, gray: np.ndarray, box: np.ndarray,
+                        to_ref: np.ndarray | None, camera: Camera) -> None:
+        """Fuse the velocity the picture of a slow vehicle shows over the last 0.4 s: its
+        texture's image displacement, carried to the ground through the plane at about
+        half the vehicle's height."""
+        assert info.patch is not None
+        got = info.patch.displacement(t, gray, box, to_ref, lag_s=_PATCH_VELOCITY_LAG_S)
+        if got is None:
+            return
+        p_then, p_now, dt = got
+        z = _PATCH_VELOCITY_HEIGHT * (info.dims[2] if info.dims is not None else 1.5)
+        pts = np.vstack([p_then, p_now, p_now + np.eye(2)])  # + 1 px in u, in v
+        w = camera.intersect_plane(pts, z)[:, :2]
+        if not np.all(np.isfinite(w)):
+            return
+        v = (w[1] - w[0]) / dt
+        jac = np.column_stack([w[2] - w[1], w[3] - w[1]])  # m per px
+        sigma_px = _PATCH_VELOCITY_PX_STD
+        cov = 2.0 * sigma_px**2 * (jac @ jac.T) / dt**2
+        cov += ((_PATCH_VELOCITY_REL * float(np.hypot(*v))) ** 2 + 0.05**2) * np.eye(2)
+        info.state = info.motion.observe_velocity(v, cov, lag_s=dt / 2)
 
     def _over_budget(self, big: np.ndarray, tids: np.ndarray, side: np.ndarray, budget: int,
                      t: float) -> np.ndarray:

@@ -188,6 +188,11 @@ tracking:
   # many image pixels (a learned detector's box of a stopped vehicle can jump between
   # two shapes; its pixels do not). null = the box test alone.
   still_patch: 1.5
+  # A track slower than this (m/s) also gets the velocity its picture shows: the image
+  # displacement of the texture under its box over 0.4 s, measured by phase correlation
+  # (the box's own jitter drops out), carried to the ground through the plane at 0.45 of
+  # the vehicle's height. null = off.
+  patch_velocity_max_mps: 6.0
   # A ground filter whose fixes have all been outside its innovation gate for this long
   # starts again at the latest fix (a track that took over another road user would only
   # creep towards it, metres off for seconds); null = off.

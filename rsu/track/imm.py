@@ -182,3 +182,17 @@ class GroundIMM(GroundKalman):
             self.xs[j], self.Ps[j] = self.x, self.P
         self._combine()
         return self.state()
+
+    def observe_velocity(self, v: ArrayLike, cov: ArrayLike, lag_s: float = 0.0,
+                         gate: float | None = 3.0) -> GroundState:
+        """The velocity measurement of :meth:`GroundKalman.observe_velocity`, in both
+        models (the CV model, kept in CA form with zero acceleration, ignores the lag)."""
+        if self.x is None:
+            raise InputError("GroundIMM.observe_velocity before the first update")
+        for j in range(2):
+            self.x, self.P = self.xs[j], self.Ps[j]
+            super().observe_velocity(v, cov, lag_s if j == 1 else 0.0, gate)
+            self.xs[j], self.Ps[j] = self.x, self.P
+        self._combine()
+        return self.state()
+

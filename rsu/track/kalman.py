@@ -295,6 +295,34 @@ class GroundKalman:
         self.P = ikh @ p @ ikh.T + k @ r @ k.T
         return self.state()
 
+    def observe_velocity(self, v: ArrayLike, cov: ArrayLike, lag_s: float = 0.0,
+                         gate: float | None = 3.0) -> GroundState:
+        """Fuse a measured velocity ``v`` (2,) m/s with covariance ``cov`` (2, 2) at the
+        current time: the mean velocity over the last ``2 * lag_s`` seconds (a
+        displacement over that span), i.e. the velocity ``lag_s`` ago, which the CA model
+        relates to the state as ``v - a * lag_s``. Skipped (state unchanged) when its
+        normalised innovation exceeds ``gate`` σ (None: never)."""
+        if self.x is None or self.P is None:
+            raise InputError("GroundKalman.observe_velocity before the first update")
+        z = np.asarray(v, np.float64).reshape(2)
+        r = np.asarray(cov, np.float64).reshape(2, 2)
+        if not (np.all(np.isfinite(z)) and np.all(np.isfinite(r)) and lag_s >= 0):
+            raise InputError(f"observe_velocity: bad velocity {z} / covariance / lag {lag_s}")
+        h = np.zeros((2, self.n))
+        h[:, 2:4] = np.eye(2)
+        if self.n == 6:
+            h[:, 4:6] = -lag_s * np.eye(2)
+        p = self.P
+        s = h @ p @ h.T + r
+        innov = z - h @ self.x
+        if gate is not None and float(innov @ np.linalg.solve(s, innov)) > gate**2 * 2:
+            return self.state()
+        k = np.linalg.solve(s, h @ p).T
+        self.x = self.x + k @ innov
+        ikh = self._eye - k @ h
+        self.P = ikh @ p @ ikh.T + k @ r @ k.T
+        return self.state()
+
     def align_with_body(self, heading_rad: float, std_rad: float,
                         min_speed_mps: float = 2.0,
                         max_slip_rad: float = math.radians(30.0)) -> GroundState:

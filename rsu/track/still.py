@@ -1,4 +1,5 @@
-"""Standing still by appearance: has the picture inside a track's box moved?
+"""Standing still, and slow motion, by appearance: how far has the picture inside a
+track's box moved?
 
 The box test (:meth:`rsu.pipeline.TrackInfo.standing_still`) reads the detector's boxes,
 and a learned detector's box of a stopped vehicle can jump between two shapes from one
@@ -13,6 +14,12 @@ Phase correlation weighs every pixel of the patch, and the road around a small v
 is part of its box, so a vehicle that drove off could correlate with the road it left at
 zero shift. Two guards: the current box must still cover the snapshot's place
 (``min_iou``), and the correlation peak must be sharp (``min_response``).
+
+The same snapshots measure how far a moving vehicle's picture went
+(:meth:`PatchStillness.displacement`): the snapshot from a fraction of a second ago is
+compared with the patch at its place moved by the box's own displacement, so what the
+correlation finds is the box's error, and the picture's displacement is free of it. The
+pipeline carries that to the ground as a velocity for slow vehicles.
 """
 
 from __future__ import annotations
@@ -33,12 +40,16 @@ from rsu.preprocess import apply_transform, invert_transform
 _PATCH_MAX_PX = 64
 
 
+def _int_box(box: np.ndarray) -> np.ndarray:
+    return np.rint(np.asarray(box, np.float64)).astype(int)
+
+
 def cut_patch(gray: np.ndarray, box: np.ndarray) -> tuple[np.ndarray, float] | None:
     """The float32 patch of ``gray`` under ``box`` (x1, y1, x2, y2 px, rounded to whole
     pixels, clipped to the image), shrunk so its longer side is at most 64 px, and the
     factor that turns its pixels back into image pixels; None when under 8 px a side."""
     h, w = gray.shape[:2]
-    b = np.rint(np.asarray(box, np.float64)).astype(int)
+    b = _int_box(box)
     x1, y1, x2, y2 = max(b[0], 0), max(b[1], 0), min(b[2], w), min(b[3], h)
     if x2 - x1 < 8 or y2 - y1 < 8:
         return None
@@ -141,6 +152,42 @@ class PatchStillness:
                                        None if to_ref is None else np.array(to_ref, float)))
         return still
 
+    def displacement(self, t: float, gray: np.ndarray, box: np.ndarray,
+                     to_ref: np.ndarray | None = None, lag_s: float = 0.4,
+                     min_iou: float = 0.5) -> tuple[np.ndarray, np.ndarray, float] | None:
+        """How far the picture of the vehicle moved over the last ``lag_s`` (call after
+        :meth:`observe` of this frame): the snapshot closest to that age is compared with
+        the patch at its place moved by the box's own displacement, so the box's jitter
+        is measured out. Returns the snapshot's centre then and where it is now, both in
+        stabilised pixels (2,), and the time between, s; None when no snapshot is of a
+        fitting age, the patch left the picture, the box no longer covers it, or the
+        correlation is weak."""
+        box = np.asarray(box, np.float64)
+        best = None
+        for snap in self.snaps:
+            age = t - snap.t
+            if lag_s / 2 <= age <= 1.5 * lag_s and (
+                    best is None or abs(age - lag_s) < abs(t - best.t - lag_s)):
+                best = snap
+        if best is None:
+            return None
+        c_then = np.array([(best.box[0] + best.box[2]) / 2, (best.box[1] + best.box[3]) / 2])
+        c_now = np.array([(box[0] + box[2]) / 2, (box[1] + box[3]) / 2])
+        step = np.rint(c_now - c_then)
+        place = _int_box(best.box) + np.tile(step, 2)
+        if box_iou(place, box)[0, 0] < min_iou:
+            return None
+        cut = cut_patch(gray, place)
+        if cut is None or cut[0].shape != best.patch.shape:
+            return None
+        dx, dy, resp = patch_shift(best.patch, cut[0])
+        if resp < self.min_response:
+            return None
+        ib = _int_box(best.box)
+        p_then = np.array([(ib[0] + ib[2]) / 2, (ib[1] + ib[3]) / 2], float)
+        p_now = p_then + step + np.array([dx, dy]) * best.scale
+        return _to_stab(p_then, best.to_ref), _to_stab(p_now, to_ref), t - best.t
+
 
 def _to_stab(p: np.ndarray, to_ref: np.ndarray | None) -> np.ndarray:
     return p if to_ref is None else apply_transform(p[None], to_ref)[0]
@@ -148,3 +195,4 @@ def _to_stab(p: np.ndarray, to_ref: np.ndarray | None) -> np.ndarray:
 
 def _to_raw(p: np.ndarray, to_ref: np.ndarray | None) -> np.ndarray:
     return p if to_ref is None else apply_transform(p[None], invert_transform(to_ref))[0]
+

@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from collections import Counter
 
+import cv2
 import numpy as np
 import pytest
 
@@ -641,6 +642,68 @@ def test_a_parked_car_whose_box_jumps_stands_still_by_its_pixels(still_patch) ->
     else:
         assert np.mean(parked) < 0.02
     assert max(np.mean(v) for v in speeds.values()) > 3.0  # the driving car still drives
+
+
+class CreepDetector:
+    """A textured car creeping sideways at 1 m/s, 24 m out, its picture drawn where a
+    point at 0.675 m height (the plane the picture's velocity is read through) projects;
+    its box's bottom (the ground fix) jumps 3 px every other frame."""
+
+    name = "creep"
+
+    def __init__(self, cam) -> None:
+        self.cam = cam
+        self.k = 0
+        self.x0 = cam.intersect_plane(np.array([[320.0, 330.0]]), 0.0)[0]
+        side = cam.intersect_plane(np.array([[330.0, 330.0]]), 0.0)[0] - self.x0
+        self.e = side / np.linalg.norm(side)
+        self.texture = cv2.GaussianBlur(
+            np.random.default_rng(2).uniform(0, 255, (40, 60)).astype(np.float32), (0, 0), 1.5)
+
+    def at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """The box (x1, y1, x2, y2) and the picture's centre (u, v) at time ``t``."""
+        g = self.x0 + self.e * t
+        foot = self.cam.project(g[None])[0]
+        centre = self.cam.project((g + np.array([0.0, 0.0, 0.675]))[None])[0]
+        box = np.array([centre[0] - 30, foot[1] - 40, centre[0] + 30, foot[1]])
+        return box, centre
+
+    def image(self, t: float) -> np.ndarray:
+        _, (u, v) = self.at(t)
+        m = np.float32([[1, 0, u - 30], [0, 1, v - 20]])
+        img = np.full((480, 640), 90, np.float32)
+        car = cv2.warpAffine(self.texture, m, (640, 480))
+        mask = cv2.warpAffine(np.ones_like(self.texture), m, (640, 480))
+        img = img * (1 - mask) + car * mask
+        return np.repeat(np.clip(img, 0, 255).astype(np.uint8)[..., None], 3, axis=2)
+
+    def detect(self, image):
+        box, _ = self.at(self.k / 25.0)
+        box[3] += 3.0 * (self.k % 2)
+        self.k += 1
+        return Detections(box[None], np.full(1, 0.9), np.full(1, class_id("car")))
+
+
+@pytest.mark.parametrize("max_mps", [None, 6.0])
+def test_a_creeping_car_gets_the_speed_its_picture_shows(max_mps) -> None:
+    from calibration.camera import Camera
+
+    cam = Camera.from_pose(800.0, 8.0, math.radians(12), cx=320, cy=240, image_size=(640, 480))
+    cfg = validate_config({
+        **fixed_camera(cam), "zenoh": {"enabled": False}, "keypoints": {"enabled": False},
+        "tracking": {"patch_velocity_max_mps": max_mps}}, "test")
+    det = CreepDetector(cam)
+    pipe = EdgePipeline(cfg, image_size=(640, 480), detector=det)
+    speeds = []
+    for k in range(100):
+        res = pipe.process(Frame(det.image(k / 25.0), TS0 + k / 25.0, k))
+        if k >= 50 and res.objects.objects:
+            speeds.append(res.objects.objects[0].speed_mps)
+    err = np.abs(np.array(speeds) - 1.0)  # true speed 1 m/s
+    if max_mps is None:
+        assert err.mean() > 0.04  # the box's jumps in the speed: measured 0.07 m/s
+    else:
+        assert err.mean() < 0.03  # measured 0.012 m/s
 
 
 def test_standing_still_needs_a_full_window_without_gaps() -> None:

@@ -333,3 +333,48 @@ def test_the_body_axis_is_ignored_for_a_crawl_or_a_fit_at_right_angles() -> None
         fast.align_with_body(float("nan"), 0.1)
     with pytest.raises(InputError):
         GroundKalman("ca").align_with_body(0.0, 0.1)
+
+
+@pytest.mark.parametrize("name", ["kalman-ca", "kalman-cv", "kalman-imm"])
+def test_a_measured_velocity_tightens_a_slow_tracks_speed(name) -> None:
+    # 1 m/s along x, fixes with 0.3 m noise: the velocity is the fixes' slope alone,
+    # or that plus a 0.1 m/s velocity measurement every frame
+    rng = np.random.default_rng(4)
+    errs = {}
+    for with_v in (False, True):
+        f = create_motion_filter(name)
+        e = []
+        for k in range(125):
+            t = k / FPS
+            s = f.update(t, np.array([1.0 * t, 0.0]) + rng.normal(0, NOISE_M, 2), NOISE_M)
+            if with_v:
+                s = f.observe_velocity(np.array([1.0, 0.0]) + rng.normal(0, 0.1, 2),
+                                       np.eye(2) * 0.01)
+            if t >= SETTLE_S:
+                e.append(abs(s.speed_mps - 1.0))
+        errs[with_v] = float(np.mean(e))
+    # measured 0.23 → 0.03 (CA), 0.33 → 0.07 (CV), 0.13 → 0.04 m/s (IMM)
+    assert errs[True] < 0.1
+    assert errs[True] < 0.35 * errs[False]
+
+
+def test_a_measured_mean_velocity_is_read_at_its_lag_and_gated() -> None:
+    # braking at 1 m/s² from 5 m/s: the picture gives the mean velocity over the last
+    # 0.4 s, i.e. the velocity 0.2 s ago; read at that lag it is no bias
+    f = GroundKalman("ca", init_accel_std=0.3)
+    for k in range(75):
+        t = k / FPS
+        f.update(t, np.array([5.0 * t - 0.5 * t * t, 0.0]), 0.3)
+        s = f.observe_velocity(np.array([5.0 - (t - 0.2), 0.0]), np.eye(2) * 0.01,
+                               lag_s=0.2)
+    assert s.vx == pytest.approx(5.0 - 74 / FPS, abs=0.05)
+    assert s.ax == pytest.approx(-1.0, abs=0.1)
+    # a velocity far outside the filter's belief (a correlation that locked on another
+    # vehicle) is skipped
+    before = (s.vx, s.vy)
+    s = f.observe_velocity(np.array([-8.0, 3.0]), np.eye(2) * 0.01)
+    assert (s.vx, s.vy) == before
+    with pytest.raises(InputError, match="before the first update"):
+        GroundKalman("cv").observe_velocity(np.zeros(2), np.eye(2))
+    with pytest.raises(InputError, match="bad velocity"):
+        f.observe_velocity(np.array([np.nan, 0.0]), np.eye(2))

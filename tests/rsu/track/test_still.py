@@ -132,3 +132,46 @@ def test_bad_settings_are_named() -> None:
         PatchStillness(window_s=0.5, every_s=1.0)
     with pytest.raises(ConfigError, match="tol_px"):
         PatchStillness(tol_px=0.0)
+
+
+def test_displacement_measures_the_picture_not_the_box() -> None:
+    # the car drives at 20 px/s; its box jitters ±3 px at random: the picture's
+    # displacement over 0.4 s is 8 px to a fraction of a pixel all the same
+    rng = np.random.default_rng(5)
+    test = PatchStillness(tol_px=1.5)
+    got = []
+    for k in range(50):
+        t = k / 25.0
+        x = 100 + 20.0 * t
+        box = np.array([x, 100, x + 50, 130]) + rng.uniform(-3, 3, 4)
+        img = scene(x, seed=k)
+        test.observe(t, img, box)
+        d = test.displacement(t, img, box, lag_s=0.4)
+        if k < 5:
+            assert d is None  # no snapshot 0.2-0.6 s old yet
+        elif d is not None:
+            p_then, p_now, dt = d
+            got.append(((p_now - p_then)[0] / dt, (p_now - p_then)[1] / dt))
+    vel = np.array(got)
+    assert len(vel) >= 40
+    assert np.median(vel[:, 0]) == pytest.approx(20.0, abs=0.5)  # px/s
+    assert np.percentile(np.abs(vel[:, 0] - 20.0), 90) < 2.0  # the box alone: ±15 px/s
+    assert np.percentile(np.abs(vel[:, 1]), 90) < 2.0
+
+
+def test_displacement_follows_the_stabilisation() -> None:
+    # a parked car, the picture moving 4 px/s with the pole: in the reference frame's
+    # pixels the displacement is (nearly) nil; in the raw frame's it is the sway
+    stab, raw = PatchStillness(tol_px=1.5), PatchStillness(tol_px=1.5)
+    for k in range(25):
+        t, s = k / 25.0, 4.0 * k / 25.0
+        box = np.array([100 + s, 100, 150 + s, 130])
+        img = scene(100 + s, seed=k)
+        to_ref = rigid_transform(0.0, (-s, 0.0), (160, 120))
+        stab.observe(t, img, box, to_ref)
+        raw.observe(t, img, box)
+        d_stab = stab.displacement(t, img, box, to_ref)
+        d_raw = raw.displacement(t, img, box)
+    speed = [np.hypot(*(d[1] - d[0])) / d[2] for d in (d_stab, d_raw)]
+    assert speed[0] < 2.0  # measured 1.7 px/s (0.6 px of correlation error in 0.36 s)
+    assert speed[1] == pytest.approx(4.0, abs=1.5)
