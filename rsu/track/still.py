@@ -101,7 +101,7 @@ class PatchStillness:
     ``every_s``: how often a snapshot is kept."""
 
     window_s: float = 1.0
-    tol_px: float = 0.75
+    tol_px: float = 1.5
     min_response: float = 0.3
     min_iou: float = 0.7
     every_s: float = 0.2
