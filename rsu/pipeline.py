@@ -103,7 +103,7 @@ _HEADING_MAX_STD = math.radians(10.0)
 _COAST_S = 0.5
 #: The appearance test of standing still (``tracking.still_patch``) is skipped for a track
 #: whose filter moves faster than this, m/s (a stopped vehicle's noisy filter rarely
-#: does; the correlation costs 0.1 ms a track).
+#: does; the correlation costs 0.15-0.24 ms a track).
 _PATCH_TEST_MAX_SPEED = 4.0
 #: The picture's velocity (``tracking.patch_velocity_max_mps``): the image displacement of
 #: a vehicle's texture over this span, s ...
