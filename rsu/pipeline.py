@@ -820,7 +820,8 @@ class EdgePipeline:
             gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
         # A box cut by the image border shows part of its vehicle: the part changes as the
         # vehicle moves, and the box's centre is not the picture's
-        cut_rows = _touches_border(raw_boxes, self.image_size) if n else np.zeros(0, bool)
+        cut_rows = (_touches_border(raw_boxes, self.image_size)
+                    if n and tcfg.patch_velocity_max_mps is not None else np.zeros(n, bool))
         for i in range(n):
             info = self.tracks[int(tids[i])]
             # Standing still in the image: the ground fixes' jitter (metres at 50 m) must

@@ -282,15 +282,22 @@ class GroundKalman:
         h = np.zeros((m, self.n))
         h[:, 2:] = np.eye(m)
         r = np.diag([speed_std**2] * 2 + [accel_std**2] * (m - 2))
-        return self._fuse_zero(h, r)
+        return self._fuse(h, r)
 
-    def _fuse_zero(self, h: np.ndarray, r: np.ndarray) -> GroundState:
-        """Fuse the pseudo-measurement ``h x = 0`` with covariance ``r`` (Joseph form)."""
+    def _fuse(self, h: np.ndarray, r: np.ndarray, z: np.ndarray | None = None,
+              gate: float | None = None) -> GroundState:
+        """Fuse the measurement ``h x = z`` (None: the pseudo-measurement ``h x = 0``)
+        with covariance ``r`` (Joseph form). With ``gate``, a measurement whose
+        normalised innovation exceeds it (σ, as a χ² of the measurement's dimension
+        times ``gate²``) leaves the state unchanged."""
         assert self.x is not None and self.P is not None
         p = self.P
         s = h @ p @ h.T + r
+        innov = -(h @ self.x) if z is None else z - h @ self.x
+        if gate is not None and float(innov @ np.linalg.solve(s, innov)) > gate**2 * len(innov):
+            return self.state()
         k = np.linalg.solve(s, h @ p).T  # P Hᵀ S⁻¹ (S symmetric)
-        self.x = self.x - k @ (h @ self.x)
+        self.x = self.x + k @ innov
         ikh = self._eye - k @ h
         self.P = ikh @ p @ ikh.T + k @ r @ k.T
         return self.state()
@@ -312,16 +319,7 @@ class GroundKalman:
         h[:, 2:4] = np.eye(2)
         if self.n == 6:
             h[:, 4:6] = -lag_s * np.eye(2)
-        p = self.P
-        s = h @ p @ h.T + r
-        innov = z - h @ self.x
-        if gate is not None and float(innov @ np.linalg.solve(s, innov)) > gate**2 * 2:
-            return self.state()
-        k = np.linalg.solve(s, h @ p).T
-        self.x = self.x + k @ innov
-        ikh = self._eye - k @ h
-        self.P = ikh @ p @ ikh.T + k @ r @ k.T
-        return self.state()
+        return self._fuse(h, r, z, gate)
 
     def align_with_body(self, heading_rad: float, std_rad: float,
                         min_speed_mps: float = 2.0,
@@ -347,7 +345,7 @@ class GroundKalman:
             return self.state()
         h = np.zeros((1, self.n))
         h[0, 2], h[0, 3] = -s_, c
-        return self._fuse_zero(h, np.array([[(speed * std_rad) ** 2 + 0.05**2]]))
+        return self._fuse(h, np.array([[(speed * std_rad) ** 2 + 0.05**2]]))
 
     def state(self) -> GroundState:
         """Current estimate with derived speed, heading and acceleration."""

@@ -44,6 +44,10 @@ def _int_box(box: np.ndarray) -> np.ndarray:
     return np.rint(np.asarray(box, np.float64)).astype(int)
 
 
+def _centre(box: np.ndarray) -> np.ndarray:
+    return np.array([(box[0] + box[2]) / 2, (box[1] + box[3]) / 2], np.float64)
+
+
 def cut_patch(gray: np.ndarray, box: np.ndarray) -> tuple[np.ndarray, float] | None:
     """The float32 patch of ``gray`` under ``box`` (x1, y1, x2, y2 px, rounded to whole
     pixels, clipped to the image), shrunk so its longer side is at most 64 px, and the
@@ -136,7 +140,7 @@ class PatchStillness:
             ref = snaps[0]
             place = ref.box
             if to_ref is not None or ref.to_ref is not None:
-                c = np.array([(place[0] + place[2]) / 2, (place[1] + place[3]) / 2])
+                c = _centre(place)
                 moved = _to_raw(_to_stab(c, ref.to_ref), to_ref) - c
                 place = place + np.tile(moved, 2)
             if box_iou(place, box)[0, 0] >= self.min_iou:
@@ -171,10 +175,9 @@ class PatchStillness:
                 best = snap
         if best is None:
             return None
-        c_then = np.array([(best.box[0] + best.box[2]) / 2, (best.box[1] + best.box[3]) / 2])
-        c_now = np.array([(box[0] + box[2]) / 2, (box[1] + box[3]) / 2])
-        step = np.rint(c_now - c_then)
-        place = _int_box(best.box) + np.tile(step, 2)
+        ib = _int_box(best.box)
+        step = np.rint(_centre(box) - _centre(best.box))
+        place = ib + np.tile(step, 2)
         if box_iou(place, box)[0, 0] < min_iou:
             return None
         cut = cut_patch(gray, place)
@@ -183,8 +186,7 @@ class PatchStillness:
         dx, dy, resp = patch_shift(best.patch, cut[0])
         if resp < self.min_response:
             return None
-        ib = _int_box(best.box)
-        p_then = np.array([(ib[0] + ib[2]) / 2, (ib[1] + ib[3]) / 2], float)
+        p_then = _centre(ib)
         p_now = p_then + step + np.array([dx, dy]) * best.scale
         return _to_stab(p_then, best.to_ref), _to_stab(p_now, to_ref), t - best.t
 

@@ -706,6 +706,42 @@ def test_a_creeping_car_gets_the_speed_its_picture_shows(max_mps) -> None:
         assert err.mean() < 0.03  # measured 0.012 m/s
 
 
+class WideCreepDetector(CreepDetector):
+    """:class:`CreepDetector` with its box widened to 200 px (a near vehicle's size)."""
+
+    def detect(self, image):
+        dets = super().detect(image)
+        xyxy = np.asarray(dets.xyxy, float).copy()
+        cx = (xyxy[0, 0] + xyxy[0, 2]) / 2
+        xyxy[0, 0], xyxy[0, 2] = cx - 100, cx + 100
+        return Detections(xyxy, dets.confidence, dets.class_id)
+
+
+@pytest.mark.parametrize("wide", [False, True])
+def test_the_picture_velocity_waits_for_a_second_of_track_and_skips_big_boxes(wide) -> None:
+    from calibration.camera import Camera
+
+    cam = Camera.from_pose(800.0, 8.0, math.radians(12), cx=320, cy=240, image_size=(640, 480))
+    speeds = {}
+    for max_mps in (None, 6.0):
+        cfg = validate_config({
+            **fixed_camera(cam), "zenoh": {"enabled": False}, "keypoints": {"enabled": False},
+            "tracking": {"patch_velocity_max_mps": max_mps}}, "test")
+        det = (WideCreepDetector if wide else CreepDetector)(cam)
+        pipe = EdgePipeline(cfg, image_size=(640, 480), detector=det)
+        out = []
+        for k in range(50):
+            res = pipe.process(Frame(det.image(k / 25.0), TS0 + k / 25.0, k))
+            out.append(res.objects.objects[0].speed_mps if res.objects.objects else None)
+        speeds[max_mps] = out
+    young = slice(0, 25)  # the track's first second
+    assert speeds[6.0][young] == speeds[None][young]
+    if wide:
+        assert speeds[6.0] == speeds[None]  # a 200-px box never gets it
+    else:
+        assert speeds[6.0][25:] != speeds[None][25:]
+
+
 def test_standing_still_needs_a_full_window_without_gaps() -> None:
     from rsu.pipeline import TrackInfo
 
