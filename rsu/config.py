@@ -116,7 +116,8 @@ class KeypointConfig(BaseModel):
         "gets the car's template, its size, and so its position and speed, wrong). Fixed "
         "true camera, CenterNet boxes, 30 s of the simulated intersection: class accuracy "
         "0.70 → 0.83 and 0.88 → 0.95 on two traffic draws, speed MAE 2.31 → 1.98 and "
-        "1.55 → 1.39 km/h."
+        "1.55 → 1.39 km/h. Every vehicle with keypoints enough for a fit is checked, also "
+        "one whose fit with its current class was rejected (a bus fitted as a car)."
     )
     max_per_frame: int | None = Field(
         4, ge=1, le=256, description="Keypoint budget: at most this many vehicles per frame "

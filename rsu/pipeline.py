@@ -801,7 +801,13 @@ class EdgePipeline:
                     info.dims = (t.length_m * info.scale, t.width_m * info.scale,
                                  t.height_m * info.scale)
                 if self.config.keypoints.class_from_fit:
-                    self._check_classes(camera, frame.ts, tids, veh[loc.from_keypoints],
+                    # every vehicle with keypoints enough for a fit, whether the fit of
+                    # its current class was kept or fell back to the box: no car template
+                    # accepts a far bus's keypoints, and a check only of the kept fits
+                    # never heard the bus template that does
+                    fitted = (np.isfinite(loc.cost) if loc.cost is not None
+                              else loc.from_keypoints)
+                    self._check_classes(camera, frame.ts, tids, veh[fitted],
                                         names, kp_xy, kp_score, boxes, prior)
             other = np.flatnonzero(~is_kp & ~_touches_border(boxes, self.image_size))
             if len(other):
@@ -1025,7 +1031,9 @@ class EdgePipeline:
                        boxes: np.ndarray, heading_prior: np.ndarray) -> None:
         """Fit every class template to the keypoints of the vehicles due a class check
         (those whose class comes from the keypoint network, at most every
-        ``_CLASS_CHECK_S`` per track) and record each class's shape log-likelihood."""
+        ``_CLASS_CHECK_S`` per track) and record each class's shape log-likelihood.
+        ``rows``: the vehicles with keypoints enough for a fit, including those whose fit
+        with their current class was rejected."""
         due = [i for i in rows.tolist() if names[i] in _REFINED_NAMES
                and ts - self.tracks[int(tids[i])].last_class_t >= _CLASS_CHECK_S]
         cands = [c for c in VEHICLE_CLASSES if c in self.templates]

@@ -341,6 +341,36 @@ def test_template_fits_correct_a_class_head_that_calls_everything_a_car(from_fit
     assert (acc >= 0.70) if from_fit else (0.45 <= acc <= 0.60), acc
 
 
+def test_a_far_bus_whose_car_fit_is_rejected_still_gets_its_class_checked() -> None:
+    """The simulated intersection's bus standing broadside at the far stop line (traffic
+    seed 0, 12-16 s, box 270 × 65 px at 51 m), true boxes without classes, true keypoints
+    and a class head that says "car": the car template's fit of its keypoints is rejected,
+    so its position falls back to the box, and the class checks used to run only on kept
+    fits: the bus stayed a car (a 4.9-m car in the safety stage) for the 37 s it stood
+    there. Checked on every fit tried, the bus template's fit names it."""
+    from rsu.sim.scenario import load_scenario
+    from rsu.sim.simulation import Simulation
+
+    sc = load_scenario("intersection")
+    sim = Simulation(sc.model_copy(update={"duration": 60.0}), seed=0)
+    det = GenericDetector()
+    cfg = validate_config({"zenoh": {"enabled": False}, **fixed_camera(sim.camera)}, "test")
+    pipe = EdgePipeline(cfg, image_size=sim.size, detector=det,
+                        keypoints=CarSayingKeypoints(det, 1.0))
+    for k, t in enumerate(sim.frame_times(4.0, start=12.0)[::3]):
+        img, truth = sim.render_at(float(t))
+        det.truth = truth
+        result = pipe.process(Frame(img, TS0 + float(t), k, truth))
+    pipe.close()
+    users = [u for u in truth.users if u.box is not None]
+    buses = [u for u in users if u.cls == "bus"]
+    assert len(buses) == 1 and buses[0].box[2] - buses[0].box[0] > 200  # the scene as said
+    iou = box_iou(np.asarray(result.detections.xyxy, float), np.array([buses[0].box]))[:, 0]
+    row = int(np.argmax(iou))
+    assert iou[row] > 0.9
+    assert result.classes[row] == "bus"
+
+
 def _observations_fed(config: dict, detector, keypoints=None, frames: int = 24) -> int:
     """Observations the pipeline submits to the self-calibrator over ``frames`` frames."""
     from rsu.sim.scenario import load_scenario
