@@ -32,6 +32,7 @@ vehicle→ground rotation maps forward (0, 1) to (cos ψ, sin ψ) and right (1, 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -77,6 +78,11 @@ _GN_STEPS = 4
 _RETRY_HEADING_RAD = np.radians(60.0)
 #: Position-uncertainty summary of a box fallback, m.
 FALLBACK_POS_STD = 1.5
+#: A box fallback of known heading sits this share of the footprint's extent along the
+#: viewing direction behind the bottom-centre's ground point: π/8 keeps the mean over
+#: headings at the heading-free (L + W) / 4 that was measured; the geometric 1/2 (fixed
+#: true camera, CenterNet, 60 s of the intersection) put seed 0 at 1.15 m against 0.94.
+BOX_DEPTH_FACTOR = math.pi / 8
 
 
 @dataclass(frozen=True)
@@ -433,20 +439,32 @@ def box_ground_points(camera: Camera, boxes: FloatArray) -> FloatArray:
 
 
 def _box_fix(
-    camera: Camera, boxes: FloatArray, length: FloatArray, width: FloatArray
+    camera: Camera, boxes: FloatArray, length: FloatArray, width: FloatArray,
+    heading: FloatArray | None = None,
 ) -> FloatArray:
     """(N, 2) footprint centres from boxes (N, 4) px alone (the keypoint fallback).
 
     The box's bottom-centre ray meets the ground at the footprint's nearest edge, so the
-    centre is pushed back along the viewing direction by about a quarter of length + width
-    (the footprint's half-extent averaged over headings). Matching a cuboid of the track's
-    heading to the box was tried and dropped: at long range it made the fixes jitter
-    (highway speed error up by a third).
+    centre is pushed back along the viewing direction. Without a heading (NaN, or
+    ``heading`` None) by a quarter of length + width, the footprint's half-extent
+    averaged over headings, as measured; with one, by the footprint's extent along the
+    viewing direction, L |cos φ| + W |sin φ| for the angle φ between the heading and the
+    view, times ``BOX_DEPTH_FACTOR`` (π/8: the same mean over headings). A bus standing
+    broadside was put 2.5 m too far. Matching a cuboid of the track's heading to the box
+    was tried and dropped: at long range it made the fixes jitter (highway speed error up
+    by a third).
     """
     ground = box_ground_points(camera, boxes)
     view = ground - camera.center[:2]
     view /= np.maximum(np.linalg.norm(view, axis=1, keepdims=True), 1e-9)
-    return ground + view * ((length + width) / 4)[:, None]
+    depth = (length + width) / 4
+    if heading is not None:
+        h = np.asarray(heading, dtype=np.float64)
+        along = np.abs(np.cos(h) * view[:, 0] + np.sin(h) * view[:, 1])
+        across = np.sqrt(np.maximum(1.0 - along**2, 0.0))
+        depth = np.where(np.isfinite(h),
+                         BOX_DEPTH_FACTOR * (length * along + width * across), depth)
+    return ground + view * depth[:, None]
 
 
 def localize(
@@ -609,7 +627,7 @@ def localize(
 
     fb = ~used
     if np.any(fb):
-        xy[fb] = _box_fix(camera, bx[fb], length[fb], width[fb])
+        xy[fb] = _box_fix(camera, bx[fb], length[fb], width[fb], head[fb])
         heading[fb] = np.nan_to_num(head[fb], nan=0.0)
     cov_xy[~used] = np.eye(2) * pos_std[~used, None, None] ** 2
     return Localization(xy, heading, scale, pos_std, rmse, used, cov_xy, fit_cost)

@@ -71,6 +71,46 @@ def test_box_fallback_when_keypoints_missing(camera) -> None:
     assert loc.pos_std[0] >= 1.0 and np.isnan(loc.rmse_px[0])
 
 
+@pytest.mark.parametrize("psi", [0.0, np.pi / 2])
+def test_a_box_fallback_of_known_heading_places_a_long_vehicle_by_its_extent(
+        camera, psi) -> None:
+    """A bus at 50 m without usable keypoints, broadside (ψ = 0: along x, across the view)
+    or end-on (ψ = π/2). Its centre lies a half-width or a half-length behind the box's
+    bottom. The heading-free quarter of length + width put the broadside one 1.8 m too
+    far and the end-on one 2.6 m too near (the simulated intersection's box fixes of buses
+    lay 1.7 m too far at the median); with the track's heading 0.9 and 1.5 m."""
+    from calibration.templates import TEMPLATES
+
+    t = TEMPLATES["bus"]
+    rng = np.random.default_rng(5)
+    kp, _ = synth(camera, [(0.0, 50.0, psi)], ["bus"], rng, noise_px=0.0)
+    # the detector's box: the hull of the bus's cuboid (the keypoints' hull stops at the
+    # wheel hubs)
+    c = np.array([(b * t.width_m / 2, a * t.length_m / 2, z)  # vehicle frame: y forward
+                  for a in (-1, 1) for b in (-1, 1) for z in (0.0, t.height_m)])
+    rot = _rot(np.array([psi]))[0]
+    uv = camera.project(np.column_stack([c[:, :2] @ rot.T + [0.0, 50.0], c[:, 2]]))
+    boxes = np.array([[uv[:, 0].min(), uv[:, 1].min(), uv[:, 0].max(), uv[:, 1].max()]])
+    none = np.zeros((1, 12))  # no keypoint usable: the box alone
+    blind = localize(camera, kp, none, ["bus"], boxes)
+    told = localize(camera, kp, none, ["bus"], boxes, heading_prior=np.array([psi]))
+    assert not blind.from_keypoints[0] and not told.from_keypoints[0]
+    err_blind = np.linalg.norm(blind.xy[0] - [0.0, 50.0])
+    err_told = np.linalg.norm(told.xy[0] - [0.0, 50.0])
+    assert err_blind > 1.5, err_blind
+    assert err_told < 1.5 and err_told < err_blind - 0.8, (err_told, err_blind)
+
+
+def test_the_heading_aware_box_fallback_keeps_the_mean_over_headings() -> None:
+    """Averaged over headings the fallback's depth is the heading-free (L + W) / 4."""
+    from rsu.localize import BOX_DEPTH_FACTOR
+
+    phi = np.linspace(0, 2 * np.pi, 3601)[:-1]
+    length, width = 12.7, 2.55
+    mean = np.mean(BOX_DEPTH_FACTOR * (length * np.abs(np.cos(phi)) + width * np.abs(np.sin(phi))))
+    assert mean == pytest.approx((length + width) / 4, rel=1e-4)
+
+
 def test_shapes_checked(camera) -> None:
     with pytest.raises(InputError, match="scores"):
         localize(camera, np.zeros((2, 12, 2)), np.zeros((2, 11)), ["car", "car"], np.zeros((2, 4)))
