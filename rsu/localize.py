@@ -79,9 +79,12 @@ _RETRY_HEADING_RAD = np.radians(60.0)
 #: Position-uncertainty summary of a box fallback, m.
 FALLBACK_POS_STD = 1.5
 #: A box fallback of known heading sits this share of the footprint's extent along the
-#: viewing direction behind the bottom-centre's ground point: π/8 keeps the mean over
-#: headings at the heading-free (L + W) / 4 that was measured; the geometric 1/2 (fixed
-#: true camera, CenterNet, 60 s of the intersection) put seed 0 at 1.15 m against 0.94.
+#: viewing direction behind the bottom-centre's ground point. π/8 keeps the mean over
+#: headings at the heading-free (L + W) / 4, below the geometric mean (L + W) / π but
+#: unbiased on the simulated intersection's car and SUV box fixes (median 0.0-0.2 m
+#: along the view: CenterNet's boxes of far vehicles reach below them); the geometric 1/2
+#: (fixed true camera, CenterNet, 60 s of the intersection) put seed 0 at 1.15 m against
+#: 0.94.
 BOX_DEPTH_FACTOR = math.pi / 8
 
 
@@ -446,13 +449,12 @@ def _box_fix(
 
     The box's bottom-centre ray meets the ground at the footprint's nearest edge, so the
     centre is pushed back along the viewing direction. Without a heading (NaN, or
-    ``heading`` None) by a quarter of length + width, the footprint's half-extent
-    averaged over headings, as measured; with one, by the footprint's extent along the
-    viewing direction, L |cos φ| + W |sin φ| for the angle φ between the heading and the
-    view, times ``BOX_DEPTH_FACTOR`` (π/8: the same mean over headings). A bus standing
-    broadside was put 2.5 m too far. Matching a cuboid of the track's heading to the box
-    was tried and dropped: at long range it made the fixes jitter (highway speed error up
-    by a third).
+    ``heading`` None) by a quarter of length + width; with one, by the footprint's extent
+    along the viewing direction, L |cos φ| + W |sin φ| for the angle φ between the heading
+    and the view, times ``BOX_DEPTH_FACTOR`` (π/8: the same mean over headings). A bus
+    standing broadside was pushed 3.8 m for its half-width of 1.3 m. Matching a cuboid of
+    the track's heading to the box was tried and dropped: at long range it made the fixes
+    jitter (highway speed error up by a third).
     """
     ground = box_ground_points(camera, boxes)
     view = ground - camera.center[:2]
@@ -633,6 +635,37 @@ def localize(
     return Localization(xy, heading, scale, pos_std, rmse, used, cov_xy, fit_cost)
 
 
+def class_fits(
+    camera: Camera,
+    keypoints_px: FloatArray,
+    scores: FloatArray,
+    boxes: FloatArray,
+    candidates: Sequence[str],
+    *,
+    heading_prior: FloatArray | None = None,
+    templates: dict[str, VehicleTemplate] | None = None,
+) -> tuple[FloatArray, NDArray[np.bool_]]:
+    """(N, K) robust cost of fitting each of K candidate class templates to N vehicles'
+    keypoints (one batched :func:`localize` of N·K fits; a vehicle with too few keypoints
+    for any fit has NaN throughout), and (N, K) whether each fit was kept (enough of the
+    keypoints agree with it). The costs of one vehicle are half χ² values of the same
+    keypoints, so their differences are log-likelihood ratios of the classes' shapes: a
+    far bus the class head calls a car keeps its roof high above long-spaced wheels,
+    which no car template at any plausible scale reproduces."""
+    kp = np.asarray(keypoints_px, dtype=np.float64)
+    n, k = len(kp), len(candidates)
+    if k == 0:
+        raise InputError("class fits: no candidate classes")
+    if n == 0:
+        return np.zeros((0, k)), np.zeros((0, k), dtype=bool)
+    rep = np.repeat(np.arange(n), k)
+    head = None if heading_prior is None else np.asarray(heading_prior, np.float64)[rep]
+    loc = localize(camera, kp[rep], np.asarray(scores, np.float64)[rep], list(candidates) * n,
+                   np.asarray(boxes, np.float64)[rep], heading_prior=head, templates=templates)
+    assert loc.cost is not None
+    return loc.cost.reshape(n, k), loc.from_keypoints.reshape(n, k)
+
+
 def class_costs(
     camera: Camera,
     keypoints_px: FloatArray,
@@ -643,21 +676,6 @@ def class_costs(
     heading_prior: FloatArray | None = None,
     templates: dict[str, VehicleTemplate] | None = None,
 ) -> FloatArray:
-    """(N, K) robust cost of fitting each of K candidate class templates to N vehicles'
-    keypoints (one batched :func:`localize` of N·K fits; a vehicle with too few keypoints
-    for any fit has NaN throughout). The costs of one vehicle are half χ² values of the
-    same keypoints, so their differences are log-likelihood ratios of the classes' shapes:
-    a far bus the class head calls a car keeps its roof high above long-spaced wheels,
-    which no car template at any plausible scale reproduces."""
-    kp = np.asarray(keypoints_px, dtype=np.float64)
-    n, k = len(kp), len(candidates)
-    if k == 0:
-        raise InputError("class_costs: no candidate classes")
-    if n == 0:
-        return np.zeros((0, k))
-    rep = np.repeat(np.arange(n), k)
-    head = None if heading_prior is None else np.asarray(heading_prior, np.float64)[rep]
-    loc = localize(camera, kp[rep], np.asarray(scores, np.float64)[rep], list(candidates) * n,
-                   np.asarray(boxes, np.float64)[rep], heading_prior=head, templates=templates)
-    assert loc.cost is not None
-    return loc.cost.reshape(n, k)
+    """The costs of :func:`class_fits` alone."""
+    return class_fits(camera, keypoints_px, scores, boxes, candidates,
+                      heading_prior=heading_prior, templates=templates)[0]

@@ -38,7 +38,7 @@ from rsu.localize import (
     MIN_SCORE,
     box_agreement,
     box_ground_points,
-    class_costs,
+    class_fits,
     implied_box,
     in_front_of,
     localize,
@@ -808,7 +808,8 @@ class EdgePipeline:
                     fitted = (np.isfinite(loc.cost) if loc.cost is not None
                               else loc.from_keypoints)
                     self._check_classes(camera, frame.ts, tids, veh[fitted],
-                                        names, kp_xy, kp_score, boxes, prior)
+                                        names, kp_xy, kp_score, boxes, prior,
+                                        loc.from_keypoints[fitted])
             other = np.flatnonzero(~is_kp & ~_touches_border(boxes, self.image_size))
             if len(other):
                 ground[other] = box_ground_points(camera, boxes[other])
@@ -1028,26 +1029,33 @@ class EdgePipeline:
 
     def _check_classes(self, camera: Camera, ts: float, tids: np.ndarray, rows: np.ndarray,
                        names: list[str], kp_xy: np.ndarray, kp_score: np.ndarray,
-                       boxes: np.ndarray, heading_prior: np.ndarray) -> None:
+                       boxes: np.ndarray, heading_prior: np.ndarray,
+                       own_kept: np.ndarray) -> None:
         """Fit every class template to the keypoints of the vehicles due a class check
         (those whose class comes from the keypoint network, at most every
         ``_CLASS_CHECK_S`` per track) and record each class's shape log-likelihood.
-        ``rows``: the vehicles with keypoints enough for a fit, including those whose fit
-        with their current class was rejected."""
+        ``rows``: the vehicles with keypoints enough for a fit; ``own_kept`` (one per row):
+        whether the fit with its current class was kept. Where it was not, the check
+        counts only if some template's fit is kept: keypoints no template explains (a
+        motion blob over two queued cars) would otherwise make it a bus."""
+        kept_own = dict(zip(rows.tolist(), np.asarray(own_kept, bool).tolist(), strict=True))
         due = [i for i in rows.tolist() if names[i] in _REFINED_NAMES
                and ts - self.tracks[int(tids[i])].last_class_t >= _CLASS_CHECK_S]
         cands = [c for c in VEHICLE_CLASSES if c in self.templates]
         if not due or len(cands) < 2:
             return
         idx = np.array(due)
-        cost = class_costs(camera, kp_xy[idx], kp_score[idx], boxes[idx], cands,
-                           heading_prior=heading_prior[idx], templates=dict(self.templates))
+        cost, kept = class_fits(camera, kp_xy[idx], kp_score[idx], boxes[idx], cands,
+                                heading_prior=heading_prior[idx],
+                                templates=dict(self.templates))
         for k, i in enumerate(due):
             info = self.tracks[int(tids[i])]
             info.last_class_t = ts
             c = cost[k]
             if not np.all(np.isfinite(c)):
                 continue  # too few keypoints for any fit
+            if not kept_own[i] and not kept[k].any():
+                continue  # no template explains these keypoints
             ll = -_CLASS_FIT_WEIGHT * (c - c.min())
             info.add_fit_check({n: float(max(v, -_CLASS_FIT_CAP))
                                 for n, v in zip(cands, ll, strict=True)})

@@ -8,7 +8,7 @@ import pytest
 from calibration.camera import Camera
 from calibration.templates import SHAPES
 from rsu.errors import InputError
-from rsu.localize import _rot, class_costs, localize
+from rsu.localize import _rot, class_costs, class_fits, localize
 
 
 @pytest.fixture
@@ -175,6 +175,10 @@ def test_class_costs_prefer_the_shape_the_keypoints_come_from(camera) -> None:
     assert np.all(np.isnan(none))
     with pytest.raises(InputError, match="no candidate"):
         class_costs(camera, kp, scores, boxes, [])
+    # the fits behind the costs: each vehicle's own template's fit is kept
+    same, kept = class_fits(camera, kp, scores, boxes, cands)
+    assert np.array_equal(same, cost, equal_nan=True) and kept.shape == cost.shape
+    assert np.all(kept[np.arange(4), [cands.index(c) for c in truth]])
 
 
 def test_position_prior(camera) -> None:

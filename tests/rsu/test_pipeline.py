@@ -371,6 +371,41 @@ def test_a_far_bus_whose_car_fit_is_rejected_still_gets_its_class_checked() -> N
     assert result.classes[row] == "bus"
 
 
+def test_a_rejected_fit_counts_as_class_evidence_only_where_some_template_fits() -> None:
+    """A bus's keypoints (its own fit rejected) give shape evidence for the bus; keypoints
+    that no template explains (a motion blob over two queued cars: with the class checks
+    on all fits the default motion detector's positions went 2.70 → 2.92 m on the
+    simulated intersection, seed 0, a merged blob fitted best as a bus) give none, unless
+    the fit of the track's own class was kept."""
+    from calibration.camera import Camera
+    from calibration.templates import SHAPES
+    from rsu.localize import _rot
+
+    cam = Camera.from_pose(1000.0, 8.0, math.radians(18), math.radians(1), cx=640, cy=360)
+    pipe = EdgePipeline(validate_config({"zenoh": {"enabled": False}, **fixed_camera(cam)},
+                                        "test"), image_size=(1280, 720))
+    kp = SHAPES["bus"].keypoints()
+    rot = _rot(np.array([0.3]))[0]
+    origin = np.array([1.0, 40.0]) - rot @ np.array([0.0, (kp[4, 1] + kp[6, 1]) / 2])
+    bus = cam.project(np.column_stack([kp[:, :2] @ rot.T + origin, kp[:, 2]]))
+    lo, hi = bus.min(axis=0), bus.max(axis=0)
+    junk = np.random.default_rng(3).uniform(lo, hi, (12, 2))  # inside the same box
+    kp_xy = np.stack([bus, junk, junk])
+    boxes = np.tile(np.r_[lo, hi], (3, 1))
+    tids = np.array([1, 2, 3])
+    for t in tids:
+        pipe._track(int(t), 0.0)
+    pipe._check_classes(cam, 1.0, tids, np.arange(3), ["vehicle"] * 3, kp_xy,
+                        np.ones((3, 12)), boxes, np.full(3, np.nan),
+                        np.array([False, False, True]))
+    pipe.close()
+    bus_info, junk_info, kept_info = (pipe.tracks[int(t)] for t in tids)
+    assert bus_info.n_fit_checks == 1
+    assert max(bus_info.fit_ll, key=bus_info.fit_ll.get) == "bus"
+    assert junk_info.n_fit_checks == 0  # no template explains it, its own fit rejected
+    assert kept_info.n_fit_checks == 1  # the same keypoints, its own fit kept: as before
+
+
 def _observations_fed(config: dict, detector, keypoints=None, frames: int = 24) -> int:
     """Observations the pipeline submits to the self-calibrator over ``frames`` frames."""
     from rsu.sim.scenario import load_scenario
