@@ -665,17 +665,3 @@ def class_fits(
     assert loc.cost is not None
     return loc.cost.reshape(n, k), loc.from_keypoints.reshape(n, k)
 
-
-def class_costs(
-    camera: Camera,
-    keypoints_px: FloatArray,
-    scores: FloatArray,
-    boxes: FloatArray,
-    candidates: Sequence[str],
-    *,
-    heading_prior: FloatArray | None = None,
-    templates: dict[str, VehicleTemplate] | None = None,
-) -> FloatArray:
-    """The costs of :func:`class_fits` alone."""
-    return class_fits(camera, keypoints_px, scores, boxes, candidates,
-                      heading_prior=heading_prior, templates=templates)[0]

@@ -8,7 +8,7 @@ import pytest
 from calibration.camera import Camera
 from calibration.templates import SHAPES
 from rsu.errors import InputError
-from rsu.localize import _rot, class_costs, class_fits, localize
+from rsu.localize import _rot, class_fits, localize
 
 
 @pytest.fixture
@@ -150,7 +150,7 @@ def test_inconsistent_keypoints_fall_back_to_the_box(camera) -> None:
     assert np.linalg.norm(loc.xy[0] - [1.0, 30.0]) < 2.5
 
 
-def test_class_costs_prefer_the_shape_the_keypoints_come_from(camera) -> None:
+def test_class_fits_prefer_the_shape_the_keypoints_come_from(camera) -> None:
     """Keypoints of a car, a van, a bus and a truck (1 px noise, far side hidden): each
     class template is fitted to each vehicle; the true class fits best, and a bus fitted
     with a car's template costs far more than with its own (the roof high above
@@ -163,7 +163,7 @@ def test_class_costs_prefer_the_shape_the_keypoints_come_from(camera) -> None:
     scores = np.ones((4, 12))
     scores[:, [1, 3, 5]] = 0.0
     cands = ["car", "suv", "van", "pickup", "bus", "truck"]
-    cost = class_costs(camera, kp, scores, boxes, cands)
+    cost, kept = class_fits(camera, kp, scores, boxes, cands)
     assert cost.shape == (4, 6) and np.all(np.isfinite(cost))
     assert [cands[k] for k in np.argmin(cost, axis=1)] == truth
     assert cost[2, 0] - cost[2, 4] > 20.0, cost[2]
@@ -171,13 +171,13 @@ def test_class_costs_prefer_the_shape_the_keypoints_come_from(camera) -> None:
     loc = localize(camera, kp, scores, truth, boxes)
     assert np.allclose(loc.cost, cost[np.arange(4), [cands.index(c) for c in truth]])
     # no keypoints: no fit, no cost
-    none = class_costs(camera, np.full((1, 12, 2), np.nan), np.zeros((1, 12)), boxes[:1], cands)
+    none, _ = class_fits(camera, np.full((1, 12, 2), np.nan), np.zeros((1, 12)), boxes[:1],
+                         cands)
     assert np.all(np.isnan(none))
     with pytest.raises(InputError, match="no candidate"):
-        class_costs(camera, kp, scores, boxes, [])
-    # the fits behind the costs: each vehicle's own template's fit is kept
-    same, kept = class_fits(camera, kp, scores, boxes, cands)
-    assert np.array_equal(same, cost, equal_nan=True) and kept.shape == cost.shape
+        class_fits(camera, kp, scores, boxes, [])
+    # each vehicle's own template's fit is kept
+    assert kept.shape == cost.shape
     assert np.all(kept[np.arange(4), [cands.index(c) for c in truth]])
 
 
