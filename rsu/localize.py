@@ -443,13 +443,13 @@ def box_ground_points(camera: Camera, boxes: FloatArray) -> FloatArray:
 
 def _box_fix(
     camera: Camera, boxes: FloatArray, length: FloatArray, width: FloatArray,
-    heading: FloatArray | None = None,
+    heading: FloatArray,
 ) -> FloatArray:
     """(N, 2) footprint centres from boxes (N, 4) px alone (the keypoint fallback).
 
     The box's bottom-centre ray meets the ground at the footprint's nearest edge, so the
-    centre is pushed back along the viewing direction. Without a heading (NaN, or
-    ``heading`` None) by a quarter of length + width; with one, by the footprint's extent
+    centre is pushed back along the viewing direction. Without a heading (NaN) by a
+    quarter of length + width; with one, by the footprint's extent
     along the viewing direction, L |cos φ| + W |sin φ| for the angle φ between the heading
     and the view, times ``BOX_DEPTH_FACTOR`` (π/8: the same mean over headings). A bus
     standing broadside was pushed 3.8 m for its half-width of 1.3 m. Matching a cuboid of
@@ -459,13 +459,11 @@ def _box_fix(
     ground = box_ground_points(camera, boxes)
     view = ground - camera.center[:2]
     view /= np.maximum(np.linalg.norm(view, axis=1, keepdims=True), 1e-9)
-    depth = (length + width) / 4
-    if heading is not None:
-        h = np.asarray(heading, dtype=np.float64)
-        along = np.abs(np.cos(h) * view[:, 0] + np.sin(h) * view[:, 1])
-        across = np.sqrt(np.maximum(1.0 - along**2, 0.0))
-        depth = np.where(np.isfinite(h),
-                         BOX_DEPTH_FACTOR * (length * along + width * across), depth)
+    h = np.asarray(heading, dtype=np.float64)
+    along = np.abs(np.cos(h) * view[:, 0] + np.sin(h) * view[:, 1])
+    across = np.sqrt(np.maximum(1.0 - along**2, 0.0))
+    depth = np.where(np.isfinite(h), BOX_DEPTH_FACTOR * (length * along + width * across),
+                     (length + width) / 4)
     return ground + view * depth[:, None]
 
 

@@ -805,8 +805,8 @@ class EdgePipeline:
                     # its current class was kept or fell back to the box: no car template
                     # accepts a far bus's keypoints, and a check only of the kept fits
                     # never heard the bus template that does
-                    fitted = (np.isfinite(loc.cost) if loc.cost is not None
-                              else loc.from_keypoints)
+                    assert loc.cost is not None  # localize always reports its fits' costs
+                    fitted = np.isfinite(loc.cost)
                     self._check_classes(camera, frame.ts, tids, veh[fitted],
                                         names, kp_xy, kp_score, boxes, prior,
                                         loc.from_keypoints[fitted])
