@@ -89,7 +89,10 @@ def run_demo(
         "auth": {"write_tokens": [DEMO_TOKEN]},
     })
     t_start = time.monotonic()
-    source = SimSource(scenario, seed=seed, duration_s=duration_s, realtime=realtime)
+    # The truth's keypoint visibility tells the scorer which road users the camera could
+    # see (a car wholly behind a bus is in the frame but not in sight): 2-6 ms a frame.
+    source = SimSource(scenario, seed=seed, duration_s=duration_s, realtime=realtime,
+                       truth_keypoints=True)
     with BackOffice(server_cfg) as office:
         http_port = office.start_http()
         base = f"http://127.0.0.1:{http_port}"

@@ -57,9 +57,20 @@ _MIN_IOU = 0.3
 
 def _in_sight(u: Any) -> bool:
     """A road user in the frame that the camera can see: a vehicle with at least one
-    keypoint visible (visibility 2), any pedestrian (the simulator gives no keypoints)."""
+    keypoint visible (visibility 2), any pedestrian (the simulator gives no keypoints).
+
+    Raises:
+        ValueError: a vehicle's truth without keypoint visibility (rendered with
+            ``keypoints=False``), which cannot say whether the camera saw it.
+    """
+    if u.cls == "pedestrian":
+        return True
     vis = getattr(u, "visibility", None)
-    return vis is None or bool(np.any(np.asarray(vis) == 2))
+    if vis is None:
+        raise ValueError(f"road user {u.id} ({u.cls}) has no keypoint visibility in its "
+                         "truth: the conflict scorer needs it (render the truth with "
+                         "keypoints: SimSource(truth_keypoints=True))")
+    return bool(np.any(np.asarray(vis) == 2))
 
 
 def _true_ttc(a: Any, b: Any) -> float:

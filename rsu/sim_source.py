@@ -30,7 +30,7 @@ class SimSource(VideoSource):
         realtime: follow the wall clock, skipping frames when the consumer is slow.
         start_s: simulated time of the first frame (traffic has filled the road by then).
         truth_keypoints: give the vehicles' true keypoints in each frame's truth (a third
-            of the rendering time; the demo's scoring does not need them).
+            few ms a frame; the demo's conflict scoring reads their visibility).
     """
 
     def __init__(

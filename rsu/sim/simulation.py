@@ -360,11 +360,11 @@ class Simulation:
         """Render the frame at time ``t`` (s): image and truth.
 
         Args:
-            keypoints: give the vehicles' true keypoints and their visibility (a third
-                of the rendering time: every keypoint is tested against the depth buffer
-                and the other road users); False leaves them None (a consumer that scores
-                boxes and positions only, such as ``rsu demo``). Night scenes compute them
-                anyway (the lights glow where they are visible).
+            keypoints: give the vehicles' true keypoints and their visibility (every
+                keypoint is tested against its own body, the depth buffer and the other
+                road users: 2-6 ms of a 30-ms intersection frame here); False leaves them
+                None (a consumer that scores boxes and positions only). Night scenes
+                compute them anyway (the lights glow where they are visible).
         """
         img, truth, _ = self.render_layers(t, keypoints=keypoints)
         return img, truth

@@ -23,8 +23,10 @@ MOVING = {1: {"xy": (0.0, 0.0), "speed": 10.0}, 2: {"xy": (20.0, 0.0)}}
 
 def truth_user(k: int, cls: str = "car") -> SimpleNamespace:
     kin = MOVING.get(k, {"xy": (100.0 * k, 50.0)})
+    vis = None if cls == "pedestrian" else np.full(12, 2, np.int8)  # all keypoints in sight
     return SimpleNamespace(id=k, cls=cls, box=box(k), xy=np.array(kin["xy"]), heading=0.0,
-                           speed=kin.get("speed", 0.0), length=4.5, width=1.8)
+                           speed=kin.get("speed", 0.0), length=4.5, width=1.8,
+                           visibility=vis)
 
 
 def frame(t: float, truth_ids: list[int], tracks: dict[int, int | None],
@@ -97,6 +99,20 @@ def test_a_conflict_with_a_hidden_vehicle_is_not_a_target() -> None:
         got = (c["true_conflicts"], c["unobservable_conflicts"], c["hidden_conflicts"])
         # the pair's two conflicts are one key: observable by the later one
         assert got == ((1, 0, 0) if late else (0, 1, 1))
+
+
+def test_a_vehicle_truth_without_visibility_is_refused_not_taken_as_in_sight() -> None:
+    """Truth rendered without keypoints cannot say whether a vehicle was hidden: the
+    scorer names the road user instead of counting it in sight (the demo once did, so
+    no conflict of its ever counted as hidden). A pedestrian needs no visibility."""
+    s = Scorer(None, conflicts=[conflict(1, 2, 2.0, 2.0)], window_s=3.0)  # type: ignore[arg-type]
+    f = frame(1.0, [1, 2], {11: 1, 12: 2})
+    f.frame.truth.users[1].visibility = None
+    with pytest.raises(ValueError, match=r"road user 2 \(car\)"):
+        s.add(f)  # type: ignore[arg-type]
+    s = Scorer(None, conflicts=[conflict(1, 2, 2.0, 2.0)], window_s=3.0)  # type: ignore[arg-type]
+    s.add(frame(1.0, [1, 2], {11: 1, 12: 2}, pedestrians=(2,)))  # type: ignore[arg-type]
+    assert s.conflict_scores()["true_conflicts"] == 1
 
 
 def test_found_only_within_window() -> None:

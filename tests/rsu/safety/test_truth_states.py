@@ -46,7 +46,9 @@ def test_engine_finds_the_true_conflicts_from_true_states() -> None:
             users.append(SimpleNamespace(
                 id=a.id, cls=a.cls, xy=tr.xy[k], heading=float(tr.heading[k]),
                 speed=float(tr.speed[k]), accel=float(tr.accel[k]),
-                length=0.5 if ped else a.length, width=0.5 if ped else a.width))
+                length=0.5 if ped else a.length, width=0.5 if ped else a.width,
+                # the engine is handed every user, hidden or not: all count as in sight
+                visibility=None if ped else np.full(12, 2, np.int8)))
         scorer.observe(float(t), users)
         if not users:
             continue
