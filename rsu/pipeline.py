@@ -287,6 +287,8 @@ class TrackInfo:
     scale: float = 1.0
     #: the ground filter's heading when the track last moved clearly, rad (NaN: never)
     heading: float = math.nan
+    #: the heading of the track's last kept template fit (keypoint fix), rad (NaN: none)
+    body_heading: float = math.nan
     #: time of the last ground fix fed to the filter, s
     last_fix_t: float = -math.inf
     #: time the keypoint network last saw this track, s
@@ -800,6 +802,8 @@ class EdgePipeline:
                     info.scale = 0.9 * info.scale + 0.1 * s
                     info.dims = (t.length_m * info.scale, t.width_m * info.scale,
                                  t.height_m * info.scale)
+                    if loc.from_keypoints[k]:
+                        info.body_heading = float(loc.heading[k])
                 if self.config.keypoints.class_from_fit:
                     # every vehicle with keypoints enough for a fit, whether the fit of
                     # its current class was kept or fell back to the box: no car template
@@ -1077,11 +1081,27 @@ class EdgePipeline:
             xy.append((s.x, s.y))
             v.append((s.vx, s.vy))
             a.append((s.ax, s.ay) if np.isfinite(s.ax) and np.isfinite(s.ay) else (0.0, 0.0))
-            hd.append(s.heading_rad if np.isfinite(s.heading_rad) else 0.0)
+            hd.append(self._safety_heading(info, s))
             ln.append(dims[0])
             wd.append(dims[1])
         return RoadUsers(np.array(ids), np.array(cls), np.array(xy), np.array(v), np.array(a),
                          np.array(hd), np.array(ln), np.array(wd))
+
+    def _safety_heading(self, info: TrackInfo, s: GroundState) -> float:
+        """The heading a road user's box takes in the safety stage, rad.
+
+        A moving user's is its filter's. Below the safety stage's heading-hold speed the
+        velocity's direction is noise, and a stopped 12-m bus turned by it reaches across
+        the next lane: the heading the track last had while clearly moving, else its
+        last template fit's (a vehicle standing since before the service started), else
+        the filter's. (The safety stage's own memory holds a heading only from frames in
+        which it saw the user at or above that speed.)
+        """
+        if s.speed_mps < self.config.safety.heading_hold_speed_mps:
+            for h in (info.heading, info.body_heading):
+                if math.isfinite(h):
+                    return h
+        return s.heading_rad if math.isfinite(s.heading_rad) else 0.0
 
     def _warning_record(self, w: Any) -> dict[str, Any]:
         d = w.to_dict(extras=False)

@@ -1048,3 +1048,38 @@ def test_a_file_replay_self_calibrates_inline_unless_configured() -> None:
             assert pipe.selfcal.inline is want, (replay, conf)
         finally:
             pipe.close()
+
+
+def test_a_stopped_bus_keeps_its_template_heading_in_the_safety_stage() -> None:
+    """A bus standing at a stop line (along x, its fit's heading 0) whose filter velocity
+    is noise pointing across the road, and a car passing it at 11 m/s in the next lane
+    (3.6 m between centres, 1.4 m between the sides): with the fit's heading the bus's
+    12 m lie along its lane and no TTC warning is raised; turned by the noise (the old
+    rule) they reach across the car's lane and one is."""
+    from calibration.camera import Camera
+    from rsu.track.kalman import GroundState
+
+    def state(t: float, x: float, y: float, vx: float, vy: float) -> GroundState:
+        sp = math.hypot(vx, vy)
+        return GroundState(t, x, y, vx, vy, 0.0, 0.0, 0.2, sp, 0.1, math.atan2(vy, vx),
+                           0.1 if sp > 1 else math.pi, 0.0, 0.1)
+
+    cam = Camera.from_pose(1000.0, 8.0, math.radians(18), math.radians(1), cx=640, cy=360)
+    kinds = {}
+    for body in (0.0, math.nan):
+        pipe = EdgePipeline(validate_config({"zenoh": {"enabled": False},
+                                             **fixed_camera(cam)}, "test"),
+                            image_size=(1280, 720))
+        bus, car = pipe._track(1, 0.0), pipe._track(2, 0.0)
+        bus.dims, bus.body_heading = (12.0, 2.5, 3.2), body
+        car.dims = (4.5, 1.8, 1.5)
+        raised = set()
+        for k in range(40):
+            t = 1000.0 + 0.1 * k
+            states = [state(t, 20.0, 46.8, 0.002, 0.03), state(t, 2.0 + 1.1 * k, 43.2, 11.0, 0.0)]
+            users = pipe._road_users(np.array([1, 2]), ["bus", "car"], states)
+            raised |= {w.kind for w in pipe.safety.step(users, t)}
+        pipe.close()
+        kinds[math.isfinite(body)] = raised
+    assert "ttc" not in kinds[True], kinds
+    assert "ttc" in kinds[False], kinds  # the filter's noise heading: a false warning
