@@ -1069,7 +1069,7 @@ class EdgePipeline:
         rows = [i for i, s in enumerate(states) if s is not None]
         if not rows:
             return RoadUsers.empty()
-        ids, cls, xy, v, a, hd, ln, wd = [], [], [], [], [], [], [], []
+        ids, cls, xy, v, a, hd, ln, wd, sd = [], [], [], [], [], [], [], [], []
         for i in rows:
             s = states[i]
             info = self.tracks[int(tids[i])]
@@ -1084,8 +1084,10 @@ class EdgePipeline:
             hd.append(self._safety_heading(info, s))
             ln.append(dims[0])
             wd.append(dims[1])
+            # NaN: the motion model gives no σ (the seed-003 baseline): taken as exact
+            sd.append(0.0 if math.isnan(s.speed_std_mps) else s.speed_std_mps)
         return RoadUsers(np.array(ids), np.array(cls), np.array(xy), np.array(v), np.array(a),
-                         np.array(hd), np.array(ln), np.array(wd))
+                         np.array(hd), np.array(ln), np.array(wd), np.array(sd))
 
     def _safety_heading(self, info: TrackInfo, s: GroundState) -> float:
         """The heading a road user's box takes in the safety stage, rad.

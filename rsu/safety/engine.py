@@ -172,7 +172,8 @@ class SafetyEngine:
             ),
         )
         self.dedup = Deduplicator()
-        self.memory = TrackMemory(c.heading_hold_speed_mps, c.rest_speed_mps)
+        self.memory = TrackMemory(c.heading_hold_speed_mps, c.rest_speed_mps,
+                                  max_speed_std_mps=c.max_speed_std_mps)
         self.persistence = Persistence()
         #: candidate pair → frames on which its boxes were seen apart (capped)
         self._apart: dict[tuple[int, int], int] = {}
@@ -348,7 +349,10 @@ class SafetyEngine:
             sev_ttc[a.ttc_s <= 0.0] = ""
         sev_pet = grade(a.pet_s, c.pet_warning_s, c.pet_critical_s)
         # velocities of new tracks have not settled: their pairs predict phantom contacts
-        settled = (age[a.i] >= c.min_track_age_s) & (age[a.j] >= c.min_track_age_s)
+        # ... nor has the velocity of a filter that gives it a large σ (just restarted)
+        known = users.speed_std <= c.max_speed_std_mps
+        settled = ((age[a.i] >= c.min_track_age_s) & (age[a.j] >= c.min_track_age_s)
+                   & known[a.i] & known[a.j])
         sev_ttc[~settled] = ""
         sev_pet[~settled] = ""
         # the pair's key across frames: by id, not by row (the rows come in the tracker's

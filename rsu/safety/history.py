@@ -52,11 +52,19 @@ class TrackMemory:
             acceleration are projected onto it (0: never hold).
         rest_speed_mps: m/s; below it a user is predicted at rest (v = a = 0; 0: never).
         forget_after_s: s; ids not seen for longer than this are forgotten.
+        max_speed_std_mps: m/s; a heading is remembered only from a user whose speed σ
+            is at most this (a restarted filter's first velocity is noise, and a bus
+            remembered 75° off as it pulled away kept that heading for 10 s).
     """
 
     def __init__(
-        self, hold_speed_mps: float, rest_speed_mps: float, forget_after_s: float = 5.0
+        self, hold_speed_mps: float, rest_speed_mps: float, forget_after_s: float = 5.0,
+        max_speed_std_mps: float = np.inf,
     ) -> None:
+        if not max_speed_std_mps > 0:
+            raise InputError(f"TrackMemory: max_speed_std_mps must be > 0, got "
+                             f"{max_speed_std_mps}")
+        self.max_speed_std_mps = float(max_speed_std_mps)
         for name, value in (
             ("hold_speed_mps", hold_speed_mps),
             ("rest_speed_mps", rest_speed_mps),
@@ -104,7 +112,8 @@ class TrackMemory:
             age[n] = max(t - first, 0.0)
             if self.hold_speed_mps > 0.0:
                 if speed[n] >= self.hold_speed_mps:
-                    self._heading[k] = float(heading[n])
+                    if users.speed_std[n] <= self.max_speed_std_mps:
+                        self._heading[k] = float(heading[n])
                 elif k in self._heading:
                     heading[n] = self._heading[k]
                     held[n] = True
@@ -126,6 +135,7 @@ class TrackMemory:
             heading=heading,
             length=users.length,
             width=users.width,
+            speed_std=users.speed_std,
         )
         return out, age
 

@@ -74,6 +74,8 @@ class RoadUsers:
         heading: (N,) rad, body forward axis, counter-clockwise from +x.
         length: (N,) m, box extent along the heading (> 0).
         width: (N,) m, box extent across the heading (> 0).
+        speed_std: (N,) m/s ≥ 0, the σ of each user's speed from its filter (inf: unknown);
+            None: zeros (the velocities are taken as exact).
     """
 
     id: npt.NDArray[np.int64]
@@ -84,6 +86,7 @@ class RoadUsers:
     heading: npt.NDArray[np.float64]
     length: npt.NDArray[np.float64]
     width: npt.NDArray[np.float64]
+    speed_std: npt.NDArray[np.float64] | None = None
 
     def __post_init__(self) -> None:
         # Copies, so that a caller mutating its arrays later cannot change this object.
@@ -121,6 +124,14 @@ class RoadUsers:
             if not np.all(np.isfinite(arr)):
                 raise InputError(f"RoadUsers.{name}: contains NaN or infinite values")
             object.__setattr__(self, name, arr)
+        sd = np.zeros(n) if self.speed_std is None else np.array(self.speed_std, np.float64)
+        if n == 0 and sd.size == 0:
+            sd = sd.reshape(0)
+        if sd.shape != (n,):
+            raise InputError(f"RoadUsers.speed_std: expected shape ({n},), got {sd.shape}")
+        if np.any(np.isnan(sd)) or np.any(sd < 0):
+            raise InputError("RoadUsers.speed_std: must be >= 0 m/s (inf: unknown), not NaN")
+        object.__setattr__(self, "speed_std", sd)
         if n and (np.any(self.length <= 0) or np.any(self.width <= 0)):
             raise InputError("RoadUsers.length/width: extents must be > 0 m")
         if np.unique(ids).size != n:

@@ -394,3 +394,24 @@ def test_confirmation_follows_the_pair_not_the_row_order() -> None:
     assert e.step(rev, dt) == []
     (w,) = e.step(fwd, 2 * dt)
     assert (w.kind, sorted(w.objects)) == ("ttc", [1, 2])
+
+
+def test_a_user_whose_speed_the_filter_does_not_know_raises_no_pair_warning() -> None:
+    """The rear-end pair at a 1.94-s TTC warns while both speeds are known to 0.2 m/s;
+    with the follower's speed σ 6.7 m/s (a filter just restarted on a jumped fix, as a
+    bus pulling away from a stop line had) the pair raises nothing, and again once its
+    σ is back within max_speed_std_mps."""
+    e = engine()
+    u = rear_end(20.0)
+
+    def with_std(std: float) -> RoadUsers:
+        return RoadUsers(u.id, u.cls, u.xy, u.v, u.a, u.heading, u.length, u.width,
+                         np.array([std, 0.2]))
+
+    assert [w.objects for w in e.step(with_std(0.2), 10.0)] == [(1, 2)]
+    e.reset()
+    assert e.step(with_std(6.7), 10.0) == []
+    assert e.step(with_std(1.5), 10.1) != []  # at the limit: known
+    with pytest.raises(InputError, match="speed_std"):
+        RoadUsers(u.id, u.cls, u.xy, u.v, u.a, u.heading, u.length, u.width,
+                  np.array([np.nan, 0.2]))

@@ -104,3 +104,23 @@ def test_persistence_counts_consecutive_frames() -> None:
         p.confirmed(["a"], 0)
     p.reset()
     assert len(p) == 0
+
+
+def test_a_heading_is_remembered_only_from_a_known_speed() -> None:
+    """A stopped bus (heading 180°, remembered) whose filter restarts at 3.6 ± 6.7 m/s
+    towards 75° keeps 180° when it is slow again: the noise is not remembered."""
+    m = TrackMemory(hold_speed_mps=2.0, rest_speed_mps=0.5, max_speed_std_mps=1.5)
+
+    def bus(speed: float, h_deg: float, std: float) -> RoadUsers:
+        h = math.radians(h_deg)
+        return RoadUsers(np.array([1]), ["bus"], np.zeros((1, 2)),
+                         [[speed * math.cos(h), speed * math.sin(h)]], np.zeros((1, 2)),
+                         [h], [12.0], [2.5], [std])
+
+    m.update(bus(5.0, 180.0, 0.2), 0.0)
+    out, _ = m.update(bus(3.6, 75.0, 6.7), 0.1)
+    assert out.heading[0] == pytest.approx(math.radians(75.0))  # fast: as given
+    out, _ = m.update(bus(1.0, 80.0, 1.0), 0.2)
+    assert out.heading[0] == pytest.approx(math.pi)  # slow: the known heading, not 75°
+    with pytest.raises(InputError, match="max_speed_std_mps"):
+        TrackMemory(2.0, 0.5, max_speed_std_mps=0.0)
