@@ -227,6 +227,9 @@ safety:
   min_apart_frames: 1
   # Road users seen for less than this take no part in TTC / PET warnings, s.
   min_track_age_s: 0.5
+  # Road users whose filter gives their speed a larger sigma than this take no part in
+  # TTC / PET warnings, nor is their heading remembered (a just-restarted filter), m/s.
+  max_speed_std_mps: 1.5
   # Below this speed a vehicle keeps the heading it last had at speed, m/s.
   heading_hold_speed_mps: 2.0
   # Slower than this a road user is predicted at rest for TTC / PET, m/s.
