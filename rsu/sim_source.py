@@ -29,8 +29,8 @@ class SimSource(VideoSource):
         start_ts: UTC epoch of the first frame (default: now).
         realtime: follow the wall clock, skipping frames when the consumer is slow.
         start_s: simulated time of the first frame (traffic has filled the road by then).
-        truth_keypoints: give the vehicles' true keypoints in each frame's truth (a third
-            few ms a frame; the demo's conflict scoring reads their visibility).
+        truth_keypoints: give the vehicles' true keypoints in each frame's truth (a few
+            ms a frame; the demo's conflict scoring reads their visibility).
     """
 
     def __init__(

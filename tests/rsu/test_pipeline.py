@@ -1083,3 +1083,22 @@ def test_a_stopped_bus_keeps_its_template_heading_in_the_safety_stage() -> None:
         kinds[math.isfinite(body)] = raised
     assert "ttc" not in kinds[True], kinds
     assert "ttc" in kinds[False], kinds  # the filter's noise heading: a false warning
+
+
+def test_the_filters_speed_sigma_reaches_the_safety_stage() -> None:
+    """The safety stage's gate on unknown speeds (safety.max_speed_std_mps) reads each
+    road user's speed σ from its ground filter; a motion model that gives none (NaN, the
+    seed-003 baseline) hands over 0, velocities taken as exact as before."""
+    from calibration.camera import Camera
+    from rsu.track.kalman import GroundState
+
+    cam = Camera.from_pose(1000.0, 8.0, math.radians(18), math.radians(1), cx=640, cy=360)
+    pipe = EdgePipeline(validate_config({"zenoh": {"enabled": False}, **fixed_camera(cam)},
+                                        "test"), image_size=(1280, 720))
+    for tid in (1, 2):
+        pipe._track(tid, 0.0)
+    states = [GroundState(1.0, 0.0, 30.0, 3.6, 0.0, 0.0, 0.0, 0.2, 3.6, std, 0.0, 0.1,
+                          0.0, 0.1) for std in (6.7, math.nan)]
+    users = pipe._road_users(np.array([1, 2]), ["car", "car"], states)
+    pipe.close()
+    assert users.speed_std.tolist() == [6.7, 0.0]
