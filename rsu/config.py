@@ -276,6 +276,15 @@ class TrackingConfig(BaseModel):
         "camera, 10-40 s of the demo's traffic: position 1.21 → 0.98 m on CenterNet boxes "
         "(None: off).",
     )
+    report_speed_max_std_mps: float | None = Field(
+        1.5, gt=0, le=100, description="An object whose ground filter gives its speed a σ "
+        "above this is sent without speed, heading and acceleration (null: not known yet), "
+        "m/s; the same bound as safety.max_speed_std_mps by default. Fixed true camera, "
+        "CenterNet, 60 s of the demo, seeds 0 / 1 / 2: speed MAE 1.24 / 1.50 / 1.01 km/h "
+        "with every speed sent, 1.15 / 1.49 / 0.98 at 1.5 m/s (seed 0: 6 % of the "
+        "object-frames without speed, mostly in a track's first second, which the MAE "
+        "skips; 1.09 km/h at 1.0 m/s, 9 %; 0.82 at 0.6, 20 %). None: always sent.",
+    )
     still_window_s: float = Field(
         1.0, gt=0, le=10, description="Window of the standing-still test, s.",
     )

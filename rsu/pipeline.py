@@ -1125,6 +1125,7 @@ class EdgePipeline:
         latlon = (np.asarray(self.geo.to_latlon(xy_all))
                   if self.geo is not None and located else None)
         row_of = {i: k for k, i in enumerate(located)}
+        max_std = self.config.tracking.report_speed_max_std_mps or math.inf
         for i in range(len(tids)):
             s = states[i]
             rec: dict[str, Any] = {"id": int(tids[i]), "class": classes[i],
@@ -1133,12 +1134,16 @@ class EdgePipeline:
             if s is not None:
                 k = row_of[i]
                 rec.update({"x_m": float(s.x), "y_m": float(s.y),
-                            "speed_mps": float(min(s.speed_mps, 200.0)),
                             "pos_std_m": float(min(max(s.pos_std_m, float(pos_std[i])), 1e4))})
-                if np.isfinite(s.accel_mps2):
-                    rec["accel_mps2"] = float(np.clip(s.accel_mps2, -100, 100))
-                if s.speed_mps > 0.5 and np.isfinite(s.heading_rad):
-                    rec["heading_deg"] = float(bearing[k])
+                # a speed the filter does not know (a track just taken up, a filter just
+                # restarted on a jumped fix) is not sent: null, as DESIGN.md has a field
+                # the edge cannot fill yet (NaN σ: the seed-003 baseline gives none)
+                if not s.speed_std_mps > max_std:
+                    rec["speed_mps"] = float(min(s.speed_mps, 200.0))
+                    if np.isfinite(s.accel_mps2):
+                        rec["accel_mps2"] = float(np.clip(s.accel_mps2, -100, 100))
+                    if s.speed_mps > 0.5 and np.isfinite(s.heading_rad):
+                        rec["heading_deg"] = float(bearing[k])
                 if latlon is not None:
                     rec.update({"lat": float(latlon[k, 0]), "lon": float(latlon[k, 1])})
                 dims = self.tracks[int(tids[i])].dims or _DEFAULT_DIMS.get(classes[i])

@@ -197,6 +197,10 @@ tracking:
   # starts again at the latest fix (a track that took over another road user would only
   # creep towards it, metres off for seconds); null = off.
   filter_reset_s: 0.5
+  # An object whose filter gives its speed a σ above this (m/s) is sent without speed,
+  # heading and acceleration: null, not known yet (a track just taken up, a filter just
+  # restarted). null = always sent.
+  report_speed_max_std_mps: 1.5
 
 safety:
   # How far ahead road users are extrapolated, s (at least the longest TTC threshold).

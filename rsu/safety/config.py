@@ -161,7 +161,8 @@ class SafetyConfig(BaseModel):
         gt=0,
         le=100,
         description="Road users whose filter gives their speed a σ above this take no part "
-        "in TTC / PET warnings, nor is their heading remembered, m/s: a filter just "
+        "in TTC / PET, speeding or wrong-way warnings, nor is their heading remembered, "
+        "m/s: a filter just "
         "restarted on a jumped fix (or a track just taken up) has a velocity metres a "
         "second off. Measured on the simulated intersection: 5 % of the vehicle samples, "
         "their velocity error 4.4-4.9 m/s at the median against 0.1 elsewhere.",

@@ -169,6 +169,7 @@ class SafetyEngine:
                 stopped_speed_mps=c.stopped_speed_mps,
                 stopped_resume_speed_mps=c.stopped_resume_speed_mps,
                 stopped_after_s=c.stopped_after_s,
+                max_speed_std_mps=c.max_speed_std_mps,
             ),
         )
         self.dedup = Deduplicator()

@@ -40,6 +40,9 @@ class RuleParams:
     stopped_speed_mps: float = 0.5
     stopped_resume_speed_mps: float = 1.0
     stopped_after_s: float = 10.0
+    #: speeding and wrong way need a speed its filter knows (σ at most this, m/s): a
+    #: filter just restarted on a jumped fix is metres a second off
+    max_speed_std_mps: float = np.inf
 
 
 class ZoneRules:
@@ -73,11 +76,13 @@ class ZoneRules:
         )[zi]
         live = np.array([z.live_lane for z in zones])[zi]
         travel = np.arctan2(users.v[:, 1], users.v[:, 0])
+        known = users.speed_std <= p.max_speed_std_mps
         with np.errstate(invalid="ignore"):
-            speeding = checked & (speed > limit + p.speeding_tolerance_mps)
+            speeding = checked & known & (speed > limit + p.speeding_tolerance_mps)
             critical = speed >= limit * p.speeding_critical_ratio
             wrong = (
                 checked
+                & known
                 & (speed >= p.wrong_way_min_speed_mps)
                 & (angle_difference(travel, lane_dir) >= p.wrong_way_min_rad)
             )

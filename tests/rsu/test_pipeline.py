@@ -1102,3 +1102,36 @@ def test_the_filters_speed_sigma_reaches_the_safety_stage() -> None:
     users = pipe._road_users(np.array([1, 2]), ["car", "car"], states)
     pipe.close()
     assert users.speed_std.tolist() == [6.7, 0.0]
+
+
+@pytest.mark.parametrize(("bound", "sent"), [(1.5, [True, False, True]),
+                                             (None, [True, True, True])])
+def test_a_speed_the_filter_does_not_know_is_sent_as_null(bound, sent) -> None:
+    """tracking.report_speed_max_std_mps: an object whose filter gives its speed a σ above
+    the bound goes out with its position but no speed, heading or acceleration (a track
+    just taken up, a filter just restarted on a jumped fix: metres a second off); a NaN σ
+    (the seed-003 baseline) sends it as before."""
+    from calibration.camera import Camera
+    from rsu.track.kalman import GroundState
+
+    cam = Camera.from_pose(1000.0, 8.0, math.radians(18), math.radians(1), cx=640, cy=360)
+    pipe = EdgePipeline(validate_config({"zenoh": {"enabled": False},
+                                         "tracking": {"report_speed_max_std_mps": bound},
+                                         **fixed_camera(cam)}, "test"), image_size=(1280, 720))
+    tids = np.array([1, 2, 3])
+    for tid in tids:
+        pipe._track(int(tid), 0.0)
+    states = [GroundState(1.0, 0.0, 30.0, 3.6, 0.0, 0.5, 0.0, 0.2, 3.6, std, 0.0, 0.1,
+                          0.5, 0.1) for std in (0.3, 6.7, math.nan)]
+    boxes = np.array([[100.0, 100.0, 150.0, 140.0]] * 3)
+    tracked = Detections(boxes, np.full(3, 0.9), np.zeros(3, int), tracker_id=tids)
+    frame = Frame(np.zeros((720, 1280, 3), np.uint8), 1.8e9, 0)
+    msg = pipe._objects_message(frame, tids, ["car"] * 3, tracked, boxes, states,
+                                np.full(3, 0.3), True, 1)
+    pipe.close()
+    for o, has in zip(msg.objects, sent, strict=True):
+        assert (o.x_m, o.y_m) == (0.0, 30.0)  # the position always goes out
+        assert (o.speed_mps is not None, o.heading_deg is not None,
+                o.accel_mps2 is not None) == (has, has, has)
+        if has:
+            assert o.speed_mps == pytest.approx(3.6) and o.accel_mps2 == pytest.approx(0.5)

@@ -56,6 +56,22 @@ def test_wrong_way() -> None:
     assert [(h.kind, h.severity, h.index) for h in hits] == [("wrong_way", "critical", 0)]
 
 
+def test_speeding_and_wrong_way_need_a_speed_the_filter_knows() -> None:
+    # a filter just restarted on a jumped fix: 70 km/h eastbound or 36 km/h westbound,
+    # both with σ 3 m/s, are not judged; the same with σ 0.3 m/s are
+    r = ZoneRules(ZoneMap([LANE]), RuleParams(**{**RULES.__dict__, "max_speed_std_mps": 1.5}))
+    base = users([[0, 0], [20, 0]], [[70 / 3.6, 0.0], [-10.0, 0.0]])
+
+    def with_sigma(sd: float) -> RoadUsers:
+        return RoadUsers(id=base.id, cls=base.cls, xy=base.xy, v=base.v, a=base.a,
+                         heading=base.heading, length=base.length, width=base.width,
+                         speed_std=np.full(2, sd))
+
+    assert r.step(with_sigma(3.0), 0.0) == []
+    hits = r.step(with_sigma(0.3), 0.1)
+    assert [(h.kind, h.index) for h in hits] == [("speeding", 0), ("wrong_way", 1)]
+
+
 def test_stopped_in_live_lane_needs_dwell_and_has_hysteresis() -> None:
     r = ZoneRules(ZoneMap([LANE, SHOULDER]), RULES)
     xy = [[0.0, 0.0], [0.0, 3.0]]  # one in the lane, one on the shoulder
