@@ -415,3 +415,20 @@ def test_a_user_whose_speed_the_filter_does_not_know_raises_no_pair_warning() ->
     with pytest.raises(InputError, match="speed_std"):
         RoadUsers(u.id, u.cls, u.xy, u.v, u.a, u.heading, u.length, u.width,
                   np.array([np.nan, 0.2]))
+
+
+def test_the_zone_rules_take_the_engines_speed_sigma_bound() -> None:
+    """safety.max_speed_std_mps reaches the zone rules: a car at 72 km/h in a 50 km/h zone
+    whose filter gives its speed σ 6.7 m/s raises no speeding warning; at σ 0.2 it does.
+    (The rules' own test hands the bound in directly.)"""
+    zone = ZoneConfig(name="east", polygon=[(-100, -1.75), (100, -1.75), (100, 1.75),
+                                            (-100, 1.75)], speed_limit_kmh=50)
+    u = scene([{"id": 1, "xy": (20, 0), "v": (20.0, 0)}])
+
+    def with_std(std: float) -> RoadUsers:
+        return RoadUsers(u.id, u.cls, u.xy, u.v, u.a, u.heading, u.length, u.width,
+                         np.array([std]))
+
+    assert SafetyEngine(SafetyConfig(zones=[zone])).step(with_std(6.7), 0.0) == []
+    (w,) = SafetyEngine(SafetyConfig(zones=[zone])).step(with_std(0.2), 0.0)
+    assert w.kind == "speeding"
