@@ -31,6 +31,7 @@ from torch.nn import functional as F
 from tqdm import tqdm
 
 from keypoints.data import Augment, LabeledCrop, heatmap_targets, load_sources, stack_examples
+from keypoints.errors import ModelError
 from keypoints.eval import pck_report
 from keypoints.gnn import GraphConfig, KeypointGraph, denormalise_xy, normalise_xy
 from keypoints.hourglass import HourglassConfig, KeypointHourglass
@@ -58,6 +59,10 @@ class TrainConfig:
     hourglass: HourglassConfig = field(default_factory=HourglassConfig)
     graph: GraphConfig = field(default_factory=GraphConfig)
     max_minutes: float | None = None  # stop stage 1 early to fit a time budget
+    #: model.pt to start both networks from (a fine-tune; ``keypoints.onnx_import``
+    #: rebuilds one from an exported model) instead of random weights
+    init: str | None = None
+    gnn_lr: float = 1e-3  # peak learning rate of stage 2 (lower for a fine-tune)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -198,6 +203,13 @@ def train(
     val = stack_examples(val_crops, size)
 
     model = KeypointHourglass(hc)
+    init = torch.load(Path(cfg.init), weights_only=False) if cfg.init else None
+    if init is not None:
+        if HourglassConfig(**init["hourglass_config"]) != hc:
+            raise ModelError(f"init {cfg.init}: hourglass {init['hourglass_config']} is not "
+                             f"the configured {hc.to_dict()}")
+        model.load_state_dict(init["hourglass"])
+        log.info("hourglass starts from %s", cfg.init)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     steps_per_epoch = math.ceil(len(train_crops) / cfg.batch)
     sched = torch.optim.lr_scheduler.OneCycleLR(
@@ -292,11 +304,13 @@ def train(
     x_val = gnn_inputs(run_hourglass(model, val["image"]), size)
 
     graph = KeypointGraph(cfg.graph)
-    gopt = torch.optim.AdamW(graph.parameters(), lr=1e-3, weight_decay=1e-4)
+    if init is not None:
+        graph.load_state_dict(init["graph"])
+    gopt = torch.optim.AdamW(graph.parameters(), lr=cfg.gnn_lr, weight_decay=1e-4)
     gbatch = 256
     gsteps = math.ceil(len(vis_t) / gbatch)
     gsched = torch.optim.lr_scheduler.OneCycleLR(
-        gopt, max_lr=1e-3, total_steps=cfg.gnn_epochs * gsteps
+        gopt, max_lr=cfg.gnn_lr, total_steps=cfg.gnn_epochs * gsteps
     )
     gen = torch.Generator().manual_seed(cfg.seed)
     for epoch in range(cfg.gnn_epochs):

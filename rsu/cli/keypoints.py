@@ -76,6 +76,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     t.add_argument("--max-minutes", type=float, default=None, help="stage-1 time budget")
     t.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
+    t.add_argument("--init", type=Path, default=None, metavar="MODEL",
+                   help="fine-tune: start both networks from a model.pt or an exported "
+                   ".onnx keypoint model (e.g. the shipped one) instead of random weights")
+    t.add_argument("--gnn-lr", type=float, default=1e-3,
+                   help="peak learning rate of the graph network (lower for a fine-tune)")
     t.add_argument(
         "--export", type=Path, default=None, help="ONNX path (default OUT/keypoints.onnx)"
     )
@@ -160,6 +165,30 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _init_checkpoint(model: Path, out: Path, size: int) -> Path:
+    """``model`` as a model.pt: an exported .onnx is rebuilt into OUT/init.pt first."""
+    if not model.is_file():
+        raise InputError(f"--init: {model} not found")
+    if model.suffix != ".onnx":
+        return model
+    import cv2
+    import numpy as np
+
+    from keypoints.onnx_import import import_onnx, import_parity, save_checkpoint
+    from rsu.sim.crops import iter_crops
+
+    # batch-norm statistics and the parity check on validation-like crops (seed 1000003)
+    imgs = np.stack([cv2.resize(c.image, (size, size), interpolation=cv2.INTER_AREA)
+                     for c in iter_crops(256, seed=1000003, size=96)])
+    hg, graph, flip = import_onnx(model, imgs)
+    diff = import_parity(hg, graph, model, imgs[:64], flip)
+    if diff["xy"] > 1e-2:
+        raise InputError(f"--init: {model} imported with keypoints {diff['xy']:.3g} px off "
+                         "onnxruntime's; refusing to fine-tune from it")
+    print(f"imported {model} (keypoints within {diff['xy']:.1e} px of onnxruntime)")
+    return save_checkpoint(hg, graph, out / "init.pt", str(model))
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     try:
         from keypoints.export import export_onnx
@@ -180,6 +209,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         lr=args.lr,
         threads=args.threads,
         max_minutes=args.max_minutes,
+        gnn_lr=args.gnn_lr,
+        init=str(_init_checkpoint(args.init, args.out, args.input_size)) if args.init else None,
         hourglass=HourglassConfig(
             input_size=args.input_size,
             channels=args.channels,
