@@ -7,6 +7,9 @@
   keypoints drawn.
 - ``rsu simulate crops --n 50000 --out DIR [--seed S] [--size 96] [--workers W]`` —
   keypoint training crops: DIR/images/%06d.jpg and DIR/labels.jsonl.
+- ``rsu simulate scene-crops --clips N --out DIR [--seed S] [--first-clip K]
+  [--frames-per-clip F] [--workers W]`` — keypoint training crops cut from full rendered
+  scenes on the CenterNet detector's boxes (same files, plus DIR/meta.json).
 
 SCENARIO is a built-in name or a path to a YAML scenario file.
 """
@@ -39,6 +42,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--size", type=int, default=96, help="crops: side in px")
     p.add_argument("--workers", type=int, default=1,
                    help="crops: parallel processes (output is the same for any number)")
+    p.add_argument("--clips", type=int, default=None, help="scene-crops: number of clips")
+    p.add_argument("--first-clip", type=int, default=0, help="scene-crops: first clip index")
+    p.add_argument("--frames-per-clip", type=int, default=6,
+                   help="scene-crops: frames rendered per clip")
     p.add_argument("--json", action="store_true", help="print a JSON summary")
     p.set_defaults(func=run)
 
@@ -50,6 +57,8 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("simulate: give a SCENARIO (see --list) or 'crops'")
     if args.scenario == "crops":
         return _crops(args)
+    if args.scenario == "scene-crops":
+        return _scene_crops(args)
     if args.preview is None and args.out is None:
         raise InputError("simulate: give --out DIR to render, or --preview FILE.png")
     return _scenario(args)
@@ -90,6 +99,32 @@ def _crops(args: argparse.Namespace) -> int:
         emit_json({"n": args.n, "labels": str(labels), "size": args.size, "seed": args.seed})
     else:
         print(f"wrote {args.n} crops to {args.out} ({labels.name})")
+    return 0
+
+
+def _scene_crops(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from rsu.cli.main import emit_json
+    from rsu.sim.scene_crops import write_scene_crops
+
+    if args.out is None:
+        raise InputError("simulate scene-crops: --out DIR is required")
+    if args.clips is None or args.clips < 1:
+        raise InputError(f"--clips: give a number >= 1, got {args.clips}")
+    with tqdm(total=args.clips, unit="clip", file=sys.stderr) as bar:
+        labels = write_scene_crops(args.clips, args.out, seed=args.seed,
+                                   first_clip=args.first_clip,
+                                   frames_per_clip=args.frames_per_clip,
+                                   workers=args.workers, progress=bar.update)
+    meta = json.loads((args.out / "meta.json").read_text())
+    counts = meta["counts"]
+    if args.json:
+        emit_json({"labels": str(labels), **meta})
+    else:
+        print(f"wrote {counts['crops']} crops from {counts['frames']} frames of {args.clips} "
+              f"clips to {args.out} ({counts['detections']} vehicle detections, "
+              f"{counts['matched']} matched)")
     return 0
 
 
