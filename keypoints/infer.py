@@ -23,12 +23,16 @@ from keypoints.schema import KEYPOINT_NAMES, NUM_KEYPOINTS, VEHICLE_CLASSES, VIS
 
 log = logging.getLogger(__name__)
 
-#: The shipped model.
+#: The shipped model, for any camera.
 DEFAULT_MODEL = Path(__file__).resolve().parent / "models" / "keypoints.onnx"
+#: The shipped model fine-tuned on simulated scenes framed on the boxes of the simulator's
+#: CenterNet detector (``keypoints/models/MODEL_CARD.md``, step 5): the companion of that
+#: detector, which is trained on the simulator only, and like it not for real footage.
+SIM_MODEL = Path(__file__).resolve().parent / "models" / "keypoints_sim.onnx"
 FORMAT_VERSION = "rsu-keypoints/1"
 OUTPUT_NAMES: tuple[str, ...] = ("xy", "xy_hourglass", "conf", "vis_prob", "class_prob")
 
-__all__ = ["DEFAULT_MODEL", "KeypointPredictor", "Keypoints"]
+__all__ = ["DEFAULT_MODEL", "SIM_MODEL", "KeypointPredictor", "Keypoints"]
 
 
 class KeypointPredictor:

@@ -79,7 +79,12 @@ class DetectorConfig(BaseModel):
 class KeypointConfig(BaseModel):
     model_config = _STRICT
     enabled: bool = Field(True, description="Run the keypoint network on vehicle boxes.")
-    model: str | None = Field(None, description="ONNX model path (default: the shipped model).")
+    model: str | None = Field(
+        None, description="ONNX model path. Default: the shipped model, or with the shipped "
+        "simulator-trained CenterNet detector (`detector.spec: centernet` without a model "
+        "path) its companion fine-tuned on the same simulated scenes, keypoints_sim.onnx "
+        "(not for real footage: keypoints/models/MODEL_CARD.md)."
+    )
     threads: int | None = Field(
         None, ge=1, le=64, description="onnxruntime threads of the keypoint model (None: "
         "half the cores with detector.ahead, else 2)."

@@ -416,6 +416,25 @@ def _track_thresholds(detector: Any, tracking: Any) -> dict[str, Any]:
     return out
 
 
+def keypoint_model(config: RsuConfig) -> str | None:
+    """The keypoint model ``config`` asks for: ``keypoints.model`` when set; else, with the
+    shipped simulator-trained CenterNet detector, the keypoint model fine-tuned on its
+    boxes in simulated scenes (``keypoints.infer.SIM_MODEL``); else None, the shipped
+    model for any camera. (On the simulated intersection the fine-tuned model gave
+    self-calibrated positions 1.12-1.38 m against 1.42-2.00 m; on the real clip video03 it
+    kept the self-calibration in the wrong f / tilt branch: MODEL_CARD.md, step 5.)"""
+    if config.keypoints.model is not None:
+        return config.keypoints.model
+    from rsu.detect import parse_detector_spec
+
+    kind, model = parse_detector_spec(config.detector.spec)
+    if kind == "centernet" and model is None:
+        from keypoints.infer import SIM_MODEL
+
+        return str(SIM_MODEL)
+    return None
+
+
 def _half_cores() -> int:
     """Threads for each of the two busy threads with detect-ahead: half the cores this
     process may use (measured on 2 cores: 42.7 fps against 38.4 with both networks on
@@ -541,7 +560,7 @@ class EdgePipeline:
             from keypoints.infer import KeypointPredictor
 
             threads = c.keypoints.threads or (_half_cores() if c.detector.ahead else 2)
-            keypoints = KeypointPredictor(c.keypoints.model, threads=threads)
+            keypoints = KeypointPredictor(keypoint_model(c), threads=threads)
         self.keypoints = keypoints or None
         self.enhancer = ContrastEnhancer(c.preprocess.clahe,
                                          dark_threshold=c.preprocess.dark_luminance)

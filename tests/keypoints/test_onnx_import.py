@@ -122,3 +122,14 @@ def test_an_init_of_another_architecture_is_refused(tmp_path, fake_crops):
                       graph=SMALL_GRAPH, init=str(init))
     with pytest.raises(ModelError, match="init"):
         train(cfg, progress=False, train_crops=fake_crops[:16], val_crops=fake_crops[150:158])
+
+
+def test_the_shipped_model_can_be_fine_tuned(fake_crops):
+    """The shipped file maps onto today's architecture code (``rsu keypoints train --init
+    keypoints/models/keypoints.onnx`` depends on it) and computes the same keypoints."""
+    from keypoints.infer import DEFAULT_MODEL
+
+    imgs = _images(fake_crops, 64)
+    hg, graph, flip = import_onnx(DEFAULT_MODEL, imgs)
+    assert flip  # shipped with the flip test built in (MODEL_CARD.md)
+    assert import_parity(hg, graph, DEFAULT_MODEL, imgs, flip)["xy"] < 1e-3

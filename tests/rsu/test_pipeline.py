@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -1135,3 +1136,31 @@ def test_a_speed_the_filter_does_not_know_is_sent_as_null(bound, sent) -> None:
                 o.accel_mps2 is not None) == (has, has, has)
         if has:
             assert o.speed_mps == pytest.approx(3.6) and o.accel_mps2 == pytest.approx(0.5)
+
+
+@pytest.mark.parametrize(("spec", "model", "expected"), [
+    ("centernet", None, "keypoints_sim.onnx"),  # the simulator's detector: its companion
+    ("centernet:/some/real_camera_centernet.onnx", None, "keypoints.onnx"),
+    ("motion", None, "keypoints.onnx"),
+    ("fastestdet", None, "keypoints.onnx"),
+    ("centernet", "/models/mine.onnx", "mine.onnx"),  # an explicit model always wins
+])
+def test_the_keypoint_model_follows_the_detector(spec, model, expected) -> None:
+    from keypoints.infer import DEFAULT_MODEL, SIM_MODEL
+    from rsu.pipeline import keypoint_model
+
+    cfg = validate_config({"detector": {"spec": spec}, "keypoints": {"model": model}}, "test")
+    chosen = keypoint_model(cfg)
+    assert Path(chosen or DEFAULT_MODEL).name == expected
+    assert SIM_MODEL.is_file() and DEFAULT_MODEL.is_file()  # both ship with the code
+
+
+def test_the_pipeline_loads_the_keypoint_model_the_detector_asks_for() -> None:
+    cfg = validate_config({"zenoh": {"enabled": False}, "detector": {"spec": "centernet"}},
+                          "test")
+    pipe = EdgePipeline(cfg, image_size=(640, 360))
+    try:
+        assert pipe.keypoints is not None
+        assert Path(pipe.keypoints.path).name == "keypoints_sim.onnx"
+    finally:
+        pipe.close()
