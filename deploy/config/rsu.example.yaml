@@ -60,7 +60,9 @@ detector:
 keypoints:
   # Run the 12-keypoint network on vehicle boxes (feeds self-calibration and localisation).
   enabled: true
-  # ONNX model path; null = the model shipped in the package (keypoints/models/).
+  # ONNX model path; null = the model shipped in the package (keypoints/models/):
+  # keypoints.onnx, or with the shipped simulator-trained `centernet` detector its
+  # companion keypoints_sim.onnx (fine-tuned on simulated scenes; not for real footage).
   model: null
   # onnxruntime threads of the keypoint model; null = half the cores with detector.ahead,
   # else 2.
