@@ -261,8 +261,10 @@ def check_keypoints(cfg: RsuConfig) -> Check:
         from keypoints.infer import KeypointPredictor
     except ImportError as exc:
         return Check("keypoints", "fail", f"the keypoint runtime cannot be imported: {exc}")
+    from rsu.pipeline import keypoint_model  # the one the pipeline loads for this detector
+
     try:
-        pred = KeypointPredictor(cfg.keypoints.model, threads=1)
+        pred = KeypointPredictor(keypoint_model(cfg), threads=1)
     except KeypointError as exc:
         return Check("keypoints", "fail", f"keypoint model does not load: {exc}")
     return Check("keypoints", "ok", f"keypoint model {pred.path} loaded")

@@ -271,3 +271,14 @@ def test_client_mode_without_a_router_fails() -> None:
     cfg = doctor.RsuConfig.model_validate({"zenoh": {"mode": "client"}})
     (c,) = doctor.check_zenoh(cfg, timeout_s=1.0)
     assert c.status == "fail" and "can reach no router" in c.detail
+
+
+@pytest.mark.parametrize(("spec", "expected"), [
+    ("centernet", "keypoints_sim.onnx"), ("motion", "keypoints.onnx"),
+])
+def test_the_keypoint_check_loads_the_model_the_pipeline_would(spec, expected) -> None:
+    from rsu.config import validate_config
+
+    check = doctor.check_keypoints(validate_config({"detector": {"spec": spec}}, "test"))
+    assert check.status == "ok"
+    assert check.detail.endswith(f"{expected} loaded"), check.detail
