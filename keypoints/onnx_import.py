@@ -19,7 +19,7 @@ from the ONNX file's weights:
    train mode then normalises by batch statistics close to the stored ones, as the
    original training did, instead of by a unit variance the folded weights never had.
 
-The result is checked against onnxruntime on the same crops (:func:`import_parity`).
+The result is checked against onnxruntime on the same crops (:func:`keypoints.export.parity`).
 """
 
 from __future__ import annotations
@@ -36,13 +36,13 @@ from onnx import numpy_helper
 from torch import nn
 
 from keypoints.errors import ModelError
-from keypoints.export import export_onnx, parity
+from keypoints.export import export_onnx
 from keypoints.gnn import GraphConfig, KeypointGraph
 from keypoints.hourglass import HourglassConfig, KeypointHourglass
 
 log = logging.getLogger(__name__)
 
-__all__ = ["import_onnx", "import_parity", "save_checkpoint"]
+__all__ = ["import_onnx", "save_checkpoint"]
 
 
 def _shift_only_bn(model: nn.Module, gen: torch.Generator) -> None:
@@ -197,28 +197,16 @@ def import_onnx(
         raise ModelError(f"{path}: its graph differs from a {hc} / {gc} export "
                          "(another architecture or exporter); cannot map its weights")
     hg, net = KeypointHourglass(hc), KeypointGraph(gc)
-    states = {"hourglass": hg.state_dict(), "graph": net.state_dict()}
     with torch.no_grad():
         _shift_only_bn(hg, torch.Generator().manual_seed(0))
-    states["hourglass"] = hg.state_dict()
-    convs = _bn_of_conv(hg)
+    # state_dict() tensors share the modules' storage: copying into them loads the weights
+    # (every parameter has its initializer: _mapping checked it)
+    states = {"hourglass": hg.state_dict(), "graph": net.state_dict()}
     for name, (which, key, transposed) in mapping.items():
         value = torch.from_numpy(np.array(inits[name].T if transposed else inits[name]))
         states[which][key].copy_(value)
-    hg.load_state_dict(states["hourglass"])
-    net.load_state_dict(states["graph"])
-    missing_bias = [c for c, b in convs.items() if f"{b}.bias" not in
-                    {k for w, k, _ in mapping.values() if w == "hourglass"}]
-    if missing_bias:
-        raise ModelError(f"{path}: no folded bias found for {missing_bias[:3]}")
     _calibrate_bn(hg, images)
     return hg.eval(), net.eval(), flip_test
-
-
-def import_parity(hg: KeypointHourglass, graph: KeypointGraph, path: str | Path,
-                  images: np.ndarray, flip_test: bool) -> dict[str, float]:
-    """Max |torch − onnxruntime| per output of the imported networks on ``images``."""
-    return parity(hg, graph, path, images, flip_test=flip_test)
 
 
 def save_checkpoint(hg: KeypointHourglass, graph: KeypointGraph, out: str | Path,

@@ -174,14 +174,15 @@ def _init_checkpoint(model: Path, out: Path, size: int) -> Path:
     import cv2
     import numpy as np
 
-    from keypoints.onnx_import import import_onnx, import_parity, save_checkpoint
+    from keypoints.export import parity
+    from keypoints.onnx_import import import_onnx, save_checkpoint
     from rsu.sim.crops import iter_crops
 
     # batch-norm statistics and the parity check on validation-like crops (seed 1000003)
     imgs = np.stack([cv2.resize(c.image, (size, size), interpolation=cv2.INTER_AREA)
                      for c in iter_crops(256, seed=1000003, size=96)])
     hg, graph, flip = import_onnx(model, imgs)
-    diff = import_parity(hg, graph, model, imgs[:64], flip)
+    diff = parity(hg, graph, model, imgs[:64], flip_test=flip)
     if diff["xy"] > 1e-2:
         raise InputError(f"--init: {model} imported with keypoints {diff['xy']:.3g} px off "
                          "onnxruntime's; refusing to fine-tune from it")

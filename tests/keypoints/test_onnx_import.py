@@ -9,10 +9,10 @@ torch = pytest.importorskip("torch")
 pytest.importorskip("onnx")
 
 from keypoints.errors import ModelError  # noqa: E402
-from keypoints.export import export_onnx  # noqa: E402
+from keypoints.export import export_onnx, parity  # noqa: E402
 from keypoints.gnn import GraphConfig, KeypointGraph  # noqa: E402
 from keypoints.hourglass import HourglassConfig, KeypointHourglass  # noqa: E402
-from keypoints.onnx_import import import_onnx, import_parity, save_checkpoint  # noqa: E402
+from keypoints.onnx_import import import_onnx, save_checkpoint  # noqa: E402
 from keypoints.train import TrainConfig, load_trained, train  # noqa: E402
 
 SMALL_HG = HourglassConfig(channels=16, order=2)
@@ -54,7 +54,7 @@ def test_the_imported_networks_compute_what_the_onnx_file_computes(tmp_path, fak
     imgs = _images(fake_crops)
     ihg, igraph, flip = import_onnx(path, imgs, SMALL_HG, SMALL_GRAPH)
     assert flip is flip_test
-    diff = import_parity(ihg, igraph, path, imgs, flip_test)
+    diff = parity(ihg, igraph, path, imgs, flip_test=flip_test)
     # float32 folding and re-splitting of the batch norms: well under 1e-3 px
     assert diff["xy"] < 1e-3 and diff["xy_hourglass"] < 1e-3
     assert diff["class_prob"] < 1e-4 and diff["vis_prob"] < 1e-4
@@ -132,4 +132,4 @@ def test_the_shipped_model_can_be_fine_tuned(fake_crops):
     imgs = _images(fake_crops, 64)
     hg, graph, flip = import_onnx(DEFAULT_MODEL, imgs)
     assert flip  # shipped with the flip test built in (MODEL_CARD.md)
-    assert import_parity(hg, graph, DEFAULT_MODEL, imgs, flip)["xy"] < 1e-3
+    assert parity(hg, graph, DEFAULT_MODEL, imgs, flip_test=flip)["xy"] < 1e-3
