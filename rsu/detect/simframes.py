@@ -18,6 +18,7 @@ import logging
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -38,6 +39,8 @@ TRAIN_SCENARIOS: tuple[str, ...] = (
     "intersection", "highway", "curve", "hard_brake", "highway_night_rain", "pedestrian_turn",
     "red_light", "stopped_vehicle", "wrong_way",
 )
+#: A clip's frames: t = start + step k + U(0, step), s.
+CLIP_START_S, CLIP_STEP_S = 8.0, 1.2
 
 
 @dataclass(frozen=True)
@@ -166,6 +169,21 @@ def frame_targets(truth: object, depth: object, scale: float | tuple[float, floa
                         np.array(klass, np.int64), np.array(ignore, bool))
 
 
+def randomised_clip(seed: int, clip: int, frames_per_clip: int,
+                    scenarios: Sequence[str] = TRAIN_SCENARIOS) -> tuple[Any, list[float], str]:
+    """Clip ``clip`` of ``seed`` with camera, render and traffic randomised: its
+    :class:`~rsu.sim.simulation.Simulation`, its frame times (s) and its scenario name."""
+    from rsu.sim.simulation import Simulation
+
+    rng = np.random.default_rng((seed, clip))
+    name = scenarios[clip % len(scenarios)]
+    sc = randomised_scenario(name, rng, CLIP_START_S + CLIP_STEP_S * frames_per_clip + 1.0)
+    sim = Simulation(sc, seed=int(rng.integers(1 << 30)), with_conflicts=False)
+    times = [CLIP_START_S + CLIP_STEP_S * k + float(rng.uniform(0, CLIP_STEP_S))
+             for k in range(frames_per_clip)]
+    return sim, times, name
+
+
 def iter_clip_frames(seed: int, clip: int, *, frames_per_clip: int = 24,
                      scenarios: Sequence[str] = TRAIN_SCENARIOS,
                      size: tuple[int, int] = FRAME_SIZE, randomise: bool = True,
@@ -175,28 +193,26 @@ def iter_clip_frames(seed: int, clip: int, *, frames_per_clip: int = 24,
     ``randomise=False`` renders the built-in scenario unchanged (its own camera and
     lighting) with traffic seed ``clip // len(scenarios)``: the demo's view, for testing.
     """
-    from rsu.sim.simulation import Simulation
-
-    rng = np.random.default_rng((seed, clip))
-    name = scenarios[clip % len(scenarios)]
-    start, step = 8.0, 1.2
     if randomise:
-        sc = randomised_scenario(name, rng, start + step * frames_per_clip + 1.0)
-        sim = Simulation(sc, seed=int(rng.integers(1 << 30)), with_conflicts=False)
+        sim, times, name = randomised_clip(seed, clip, frames_per_clip, scenarios)
     else:  # the scenario exactly as built in, traffic seed = clip
         from rsu.sim.scenario import load_scenario
+        from rsu.sim.simulation import Simulation
 
+        rng = np.random.default_rng((seed, clip))
+        name = scenarios[clip % len(scenarios)]
         # Full duration: designed conflicts are solved over the scenario's own timing.
         sim = Simulation(load_scenario(name), seed=clip // len(scenarios),
                          with_conflicts=False)
-        step = max((sim.scenario.duration - start - 2.0) / frames_per_clip, 0.1)
+        step = max((sim.scenario.duration - CLIP_START_S - 2.0) / frames_per_clip, 0.1)
+        times = [CLIP_START_S + step * k + float(rng.uniform(0, step))
+                 for k in range(frames_per_clip)]
     w, h = sim.size
     # Per axis: 1280×720 frames stored at 576×320 shrink by 0.45 in x and 0.444 in y. (The
     # shipped detector was trained on targets scaled by the x factor in both axes, see
     # DETECTOR_CARD.md "Box y scale".)
     scale = (size[0] / w, size[1] / h)
-    for k in range(frames_per_clip):
-        t = start + step * k + float(rng.uniform(0, step))
+    for t in times:
         img, truth, depth = sim.render_layers(t)
         small = cv2.resize(img, size, interpolation=cv2.INTER_AREA)
         yield small, frame_targets(truth, depth, scale), name

@@ -6,8 +6,9 @@ shifted), of a vehicle drawn by the full-frame renderer (small and soft when far
 partly hidden when queued behind another), on the contrast-enhanced frame. This module
 makes crops of exactly that kind, so a fine-tune sees the run-time input:
 
-1. a clip is set up like :func:`rsu.detect.simframes.iter_clip_frames` (randomised
-   built-in scenario, frames at t = 8 + 1.2 k + U(0, 1.2) s), rendered at full resolution;
+1. a clip is set up by :func:`rsu.detect.simframes.randomised_clip`, as the detector's
+   training frames (randomised built-in scenario, frames at t = 8 + 1.2 k + U(0, 1.2) s),
+   rendered at full resolution;
 2. the frame goes through the pipeline's preprocessing (:class:`rsu.preprocess.
    ContrastEnhancer` from the default config) and its detector (``centernet`` with the
    options :class:`rsu.pipeline.EdgePipeline` passes);
@@ -34,7 +35,7 @@ from numpy.typing import NDArray
 
 from calibration.templates import VEHICLE_CLASSES
 from keypoints.crop import crop_transform
-from rsu.detect.simframes import TRAIN_SCENARIOS, randomised_scenario
+from rsu.detect.simframes import randomised_clip
 from rsu.detections import box_iou
 from rsu.errors import InputError
 from rsu.sim.crops import CropSample, crop_record
@@ -49,8 +50,6 @@ DETECTOR_SPEC = "centernet"
 _VEHICLE_NAMES = frozenset(VEHICLE_CLASSES) | {"vehicle"}
 #: Names of the counters in ``meta.json`` and of ``iter_scene_crops(stats=...)``.
 COUNTERS = ("frames", "detections", "matched", "unmatched", "no_visible", "crops")
-#: Frame times t = start + step k + U(0, step), as in ``iter_clip_frames``.
-_START, _STEP = 8.0, 1.2
 
 
 def pipeline_config(spec: str = DETECTOR_SPEC) -> Any:
@@ -87,17 +86,6 @@ def pipeline_enhancer(config: Any = None) -> Any:
 
     c = config if config is not None else pipeline_config()
     return ContrastEnhancer(c.preprocess.clahe, dark_threshold=c.preprocess.dark_luminance)
-
-
-def _clip_simulation(seed: int, clip: int, frames_per_clip: int
-                     ) -> tuple[Any, np.random.Generator]:
-    """The clip's simulation and generator, set up as ``iter_clip_frames(randomise=True)``."""
-    from rsu.sim.simulation import Simulation
-
-    rng = np.random.default_rng((seed, clip))
-    name = TRAIN_SCENARIOS[clip % len(TRAIN_SCENARIOS)]
-    sc = randomised_scenario(name, rng, _START + _STEP * frames_per_clip + 1.0)
-    return Simulation(sc, seed=int(rng.integers(1 << 30)), with_conflicts=False), rng
 
 
 def region_transform(box: FloatArray, context: float, max_side: int
@@ -220,9 +208,8 @@ def iter_scene_crops(seed: int, clip: int, *, frames_per_clip: int = 6, detector
         raise InputError(f"max_side: must be >= 16 px, got {max_side}")
     det = detector if detector is not None else pipeline_detector()
     enhancer = pipeline_enhancer()
-    sim, rng = _clip_simulation(int(seed), int(clip), frames_per_clip)
-    for k in range(frames_per_clip):
-        t = _START + _STEP * k + float(rng.uniform(0, _STEP))
+    sim, times, _ = randomised_clip(int(seed), int(clip), frames_per_clip)
+    for t in times:
         image, truth, _ = sim.render_layers(t)
         yield from _frame_crops(enhancer.apply(image).image, truth, det, min_box_px,
                                 match_iou, context, max_side, stats)

@@ -10,10 +10,10 @@ import pytest
 from calibration.templates import VEHICLE_CLASSES
 from keypoints.crop import crop_transform
 from keypoints.data import LabeledCrop, load_crops_dir, make_example
+from rsu.detect.simframes import randomised_clip
 from rsu.detections import Detections, box_iou
 from rsu.sim.scene_crops import (
     COUNTERS,
-    _clip_simulation,
     _cut_region,
     iter_scene_crops,
     match_detections,
@@ -127,8 +127,8 @@ class ShiftedTruth:
 @pytest.mark.parametrize("max_side", [192, 40])  # 40: most regions shrunk
 def test_fake_detector_boxes_and_keypoints_follow_the_transform(max_side):
     dx, dy = 3.0, -2.0
-    sim, rng = _clip_simulation(SEED, CLIP, 1)
-    truth = sim.render_layers(8.0 + float(rng.uniform(0, 1.2)))[1]
+    sim, times, _ = randomised_clip(SEED, CLIP, 1)
+    truth = sim.render_layers(times[0])[1]
     users = [u for u in truth.users if u.keypoints is not None and u.box is not None]
     boxes = np.array([u.box for u in users], np.float64)
     fake = ShiftedTruth(boxes, dx, dy)
