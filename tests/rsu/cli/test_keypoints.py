@@ -176,3 +176,25 @@ def test_export_of_a_missing_checkpoint_exits_2_naming_it(tmp_path):
     r = _rsu("keypoints", "export", str(tmp_path / "nope.pt"), "--out", str(tmp_path / "x.onnx"),
              check=False)
     assert r.returncode == 2 and "nope.pt" in r.stderr
+
+
+def test_train_init_from_the_shipped_onnx_writes_a_checkpoint_that_reproduces_it(tmp_path):
+    """``rsu keypoints train --init keypoints/models/keypoints.onnx`` starts from the
+    networks rebuilt out of the ONNX file (OUT/init.pt); a .pt is taken as it is."""
+    pytest.importorskip("torch")
+    from keypoints.export import parity
+    from keypoints.train import load_trained
+    from rsu.cli.keypoints import _init_checkpoint
+    from rsu.errors import InputError
+    from rsu.sim.crops import iter_crops
+
+    init = _init_checkpoint(DEFAULT_MODEL, tmp_path, 64)
+    assert init == tmp_path / "init.pt"
+    hg, graph, summary = load_trained(init)
+    assert summary["imported_from"] == str(DEFAULT_MODEL)
+    imgs = np.stack([cv2.resize(c.image, (64, 64), interpolation=cv2.INTER_AREA)
+                     for c in iter_crops(16, seed=5, size=96)])  # not the import's crops
+    assert parity(hg, graph, DEFAULT_MODEL, imgs, flip_test=True)["xy"] < 1e-3
+    assert _init_checkpoint(init, tmp_path / "other", 64) == init
+    with pytest.raises(InputError, match=r"missing\.onnx not found"):
+        _init_checkpoint(tmp_path / "missing.onnx", tmp_path, 64)
