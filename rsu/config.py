@@ -243,6 +243,11 @@ class TrackingConfig(BaseModel):
         "claimed in the same frame by this IoU or more starts no track: a detector's second "
         "peak on a vehicle already tracked would become a duplicate (None: off).",
     )
+    new_track_outscore: float | None = Field(
+        1.2, gt=0, le=10, description="... unless it scores at least this many times the "
+        "overlapped box: a second peak is weaker than its vehicle's own, while a vehicle "
+        "in front of a tracked one, less hidden, often scores higher (None: no exception).",
+    )
     lost_max_area_ratio: float | None = Field(
         2.0, gt=1, le=100, description="A lost track is taken up again only by a detection "
         "whose box area is within this factor of its predicted box: a bus's lost track, "

@@ -567,7 +567,8 @@ class EdgePipeline:
         self.stabilizer = Stabilizer() if c.preprocess.stabilize else None
         self.tracker = ByteTracker(**_track_thresholds(detector, c.tracking),
                                    new_track_max_iou=c.tracking.new_track_max_iou,
-                                   lost_max_area_ratio=c.tracking.lost_max_area_ratio)
+                                   lost_max_area_ratio=c.tracking.lost_max_area_ratio,
+                                   new_track_outscore=c.tracking.new_track_outscore)
         self.tracks: dict[int, TrackInfo] = {}
         self.templates = (
             load_templates(c.calibration.template) if c.calibration.template else TEMPLATES

@@ -170,6 +170,10 @@ tracking:
   # or more starts no track (a detector's second peak on a vehicle already tracked would
   # become a duplicate); null = off.
   new_track_max_iou: 0.3
+  # ... unless it scores at least this many times the box it overlaps: a second peak is
+  # weaker than its vehicle's own, while a car stopped in front of a tracked one, less
+  # hidden, often scores higher; null = no exception.
+  new_track_outscore: 1.2
   # A lost track is taken up again only by a detection whose box area is within this
   # factor of its predicted box (a bus's lost track, left where the bus stood, would take
   # the car queued behind); null = off.

@@ -20,7 +20,10 @@ Algorithm per frame:
    tentative tracks — unless one overlaps a box a confirmed track claimed this frame by
    ``new_track_max_iou`` or more: a second peak on a vehicle already tracked (a centre-heat
    detector's ghost between two overlapping cars, or on a long truck) would otherwise
-   become a duplicate track that steals the vehicle's detection every other frame. A
+   become a duplicate track that steals the vehicle's detection every other frame. Such
+   a peak is weaker than the vehicle's own, so a detection that outscores every box it
+   overlaps by ``new_track_outscore`` still starts one: a car stopped in front of a
+   tracked one, less hidden than it, that the rule alone would never let be tracked. A
    track is confirmed on its second consecutive hit.
 5. Unmatched confirmed tracks become *lost* and keep predicting for ``max_lost_frames``
    frames, so a vehicle reappearing after an occlusion gets its old id back — but only a
@@ -168,7 +171,9 @@ class ByteTracker:
             (ByteTrack's track buffer; ~1 s at 30 fps).
         fuse_score: multiply IoU by detection confidence in stage one (ByteTrack default).
         new_track_max_iou: an unmatched detection overlapping a box claimed by a confirmed
-            track this frame by this IoU or more starts no track (None: no such rule).
+            track this frame by this IoU or more starts no track (None: no such rule) ...
+        new_track_outscore: ... unless its score is at least this many times that box's
+            (None: no exception).
         lost_max_area_ratio: a lost track matches only detections whose box area is
             within this factor (either way) of its predicted box (None: any size).
     """
@@ -185,6 +190,7 @@ class ByteTracker:
         fuse_score: bool = True,
         new_track_max_iou: float | None = None,
         lost_max_area_ratio: float | None = None,
+        new_track_outscore: float | None = None,
     ) -> None:
         if not 0.0 <= low_threshold <= high_threshold <= 1.0:
             raise ConfigError(
@@ -213,6 +219,10 @@ class ByteTracker:
         self.fuse_score = bool(fuse_score)
         self.new_track_max_iou = new_track_max_iou
         self.lost_max_area_ratio = lost_max_area_ratio
+        if new_track_outscore is not None and not new_track_outscore > 0:
+            raise ConfigError(f"new_track_outscore must be > 0 or None, got "
+                              f"{new_track_outscore}")
+        self.new_track_outscore = new_track_outscore
         self.kf = BoxKalman()
         self.frame_id = 0
         self._next_id = 1
@@ -334,9 +344,14 @@ class ByteTracker:
         # new tentative tracks, not on a vehicle a confirmed track already holds
         births = [left[di] for di in un_left if conf[left[di]] >= self.new_track_threshold]
         if births and self.new_track_max_iou is not None and (assigned > 0).any():
-            overlap = box_iou(boxes[births], boxes[assigned > 0]).max(axis=1)
-            births = [d for d, o in zip(births, overlap, strict=True)
-                      if o < self.new_track_max_iou]
+            held = np.flatnonzero(assigned > 0)
+            iou = box_iou(boxes[births], boxes[held])
+            blocked = iou >= self.new_track_max_iou
+            if self.new_track_outscore is not None:
+                # a second peak is weaker than the vehicle's own; a vehicle in front of
+                # the held one, less hidden, usually scores higher than it
+                blocked &= conf[births][:, None] < self.new_track_outscore * conf[held][None, :]
+            births = [d for d, b in zip(births, blocked.any(axis=1), strict=True) if not b]
         for d in births:
             mean, cov = self.kf.initiate(_xyxy_to_cxcywh(boxes[d]))
             t = Track(

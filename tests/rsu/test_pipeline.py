@@ -519,12 +519,14 @@ class JitterDetector:
 
 class GhostDetector:
     """A car driving across (4 px/frame) and, from the 5th frame on, a weaker second box on
-    it shifted by a third of its width (IoU 0.5): a centre-heat-map detector's second peak."""
+    it shifted by a third of its width (IoU 0.5): a centre-heat-map detector's second peak.
+    ``scores``: the car's and the second box's."""
 
     name = "ghost"
 
-    def __init__(self) -> None:
+    def __init__(self, scores: tuple[float, float] = (0.9, 0.7)) -> None:
         self.k = 0
+        self.scores = list(scores)
 
     def detect(self, image):
         x = 100.0 + 4.0 * self.k
@@ -532,7 +534,7 @@ class GhostDetector:
         boxes = [[x, 260.0, x + 60.0, 300.0]]
         if self.k > 5:
             boxes.append([x + 20.0, 258.0, x + 80.0, 298.0])
-        return Detections(np.array(boxes), [0.9, 0.7][:len(boxes)],
+        return Detections(np.array(boxes), self.scores[:len(boxes)],
                           np.full(len(boxes), class_id("car")))
 
 
@@ -642,6 +644,18 @@ def test_a_second_box_on_a_tracked_car_is_no_second_road_user(max_iou) -> None:
     ids = {i for row in _track_ids_per_frame({"new_track_max_iou": max_iou}, GhostDetector(), 40)
            for i in row}
     assert len(ids) == (2 if max_iou is None else 1)
+
+
+@pytest.mark.parametrize(("outscore", "n_ids"), [(1.2, 2), (None, 1), (1.5, 1)])
+def test_a_box_outscoring_the_tracked_one_is_a_second_road_user(outscore, n_ids) -> None:
+    """The same overlap (IoU 0.5), the tracked car at 0.65 and the second box at 0.8 (1.23
+    times it: a car stopped in front of the tracked one, less hidden than it): tracked
+    with the default ``new_track_outscore`` 1.2, not without the exception or at 1.5."""
+    assert validate_config({}, "test").tracking.new_track_outscore == 1.2  # the default
+    ids = {i for row in _track_ids_per_frame({"new_track_outscore": outscore},
+                                             GhostDetector((0.65, 0.8)), 40)
+           for i in row}
+    assert len(ids) == n_ids
 
 
 @pytest.mark.parametrize("still_px", [None, 4.0])

@@ -146,16 +146,18 @@ def test_tentative_track_needs_a_second_hit():
     assert tracker.update(box).tracker_id.tolist() == [1]
 
 
-def _with_neighbour(shift_px: float, tracker: ByteTracker, frames: int = 20) -> list[int]:
+def _with_neighbour(shift_px: float, tracker: ByteTracker, frames: int = 20,
+                    scores: tuple[float, float] = (0.9, 0.8)) -> list[int]:
     """A 40x30 px vehicle moving 3 px/frame, tracked from frame 0; from frame 5 on a second
-    confident box ``shift_px`` to its right in every frame. The ids reported per frame."""
+    confident box ``shift_px`` to its right in every frame (``scores``: the vehicle's and
+    the second box's). The number of ids reported per frame."""
     counts = []
     for f in range(frames):
         x = 100 + 3 * f
-        boxes, conf = [[x, 100, x + 40, 130]], [0.9]
+        boxes, conf = [[x, 100, x + 40, 130]], [scores[0]]
         if f >= 5:
             boxes.append([x + shift_px, 100, x + shift_px + 40, 130])
-            conf.append(0.8)
+            conf.append(scores[1])
         out = tracker.update(Detections(np.array(boxes, np.float32), conf, [0] * len(conf)))
         counts.append(len(set(out.tracker_id.tolist())))
     return counts
@@ -170,6 +172,22 @@ def test_second_peak_on_a_tracked_vehicle_starts_no_track():
     assert max(_with_neighbour(12, ByteTracker(new_track_max_iou=0.3))) == 1
     counts = _with_neighbour(28, ByteTracker(new_track_max_iou=0.3))
     assert counts[:6] == [1] * 6 and counts[7:] == [2] * (len(counts) - 7)
+
+
+@pytest.mark.parametrize(("second", "tracked"), [(0.8, True), (0.7, False)])
+def test_a_box_that_outscores_the_tracked_one_it_overlaps_starts_a_track(second, tracked):
+    """The same 12 px overlap (IoU 0.54), but the tracked box scores 0.6: a second box
+    scoring 0.8 (1.33 times it; a car stopped in front of the tracked one, less hidden)
+    gets a track of its own with ``new_track_outscore=1.2``, one scoring 0.7 (1.17 times)
+    is taken for a second peak and does not; without the exception neither does."""
+    def counts(outscore: float | None) -> list[int]:
+        return _with_neighbour(12, ByteTracker(new_track_max_iou=0.3,
+                                               new_track_outscore=outscore),
+                               scores=(0.6, second))
+    with_rule = counts(1.2)
+    assert with_rule[:6] == [1] * 6
+    assert with_rule[7:] == [2 if tracked else 1] * (len(with_rule) - 7)
+    assert max(counts(None)) == 1
 
 
 def _bus_leaves(tracker: ByteTracker) -> tuple[int, list[int]]:
@@ -207,6 +225,8 @@ def test_config_errors():
         ByteTracker(lost_max_area_ratio=1.0)
     with pytest.raises(ConfigError, match="new_track_max_iou"):
         ByteTracker(new_track_max_iou=0.0)
+    with pytest.raises(ConfigError, match="new_track_outscore"):
+        ByteTracker(new_track_outscore=0.0)
     with pytest.raises(ConfigError, match="low_threshold"):
         ByteTracker(low_threshold=0.6, high_threshold=0.5)
     with pytest.raises(ConfigError, match="match_iou"):
