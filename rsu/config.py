@@ -295,6 +295,13 @@ class TrackingConfig(BaseModel):
         "object-frames without speed, mostly in a track's first second, which the MAE "
         "skips; 1.09 km/h at 1.0 m/s, 9 %; 0.82 at 0.6, 20 %). None: always sent.",
     )
+    report_disputed_speed: bool = Field(
+        False, description="Send the speed of an object whose ground filter is gating "
+        "its fixes (they disagree with it beyond the 3-σ gate: a track that slid onto "
+        "another road user, a manoeuvre, or outliers; until they agree again or the "
+        "filter restarts). False: sent without speed, heading and acceleration, as an "
+        "unknown speed is. The safety stage uses such a speed either way.",
+    )
     still_window_s: float = Field(
         1.0, gt=0, le=10, description="Window of the standing-still test, s.",
     )

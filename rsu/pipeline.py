@@ -923,8 +923,13 @@ class EdgePipeline:
                 warn_list = self.safety.step(users, frame.ts)
         t0 = lap("safety", t0)
 
+        # a filter whose fixes it is gating does not know its speed (below); the safety
+        # stage still extrapolates it: an emergency brake is when fixes disagree most
+        disputed = [tcfg.report_disputed_speed is False
+                    and bool(getattr(self.tracks[int(t)].motion, "disputed", False))
+                    for t in tids]
         objects = self._objects_message(frame, tids, classes, tracked, boxes, states,
-                                        pos_std, camera is not None, version)
+                                        pos_std, camera is not None, version, disputed)
         messages: list[Message] = [objects]
         if warn_list:
             warnings_msg = WarningsMessage.model_validate({
@@ -1133,7 +1138,9 @@ class EdgePipeline:
     def _objects_message(self, frame: Frame, tids: np.ndarray, classes: list[str],
                          tracked: Detections, boxes: np.ndarray,
                          states: list[GroundState | None], pos_std: np.ndarray,
-                         calibrated: bool, version: int) -> ObjectsMessage:
+                         calibrated: bool, version: int,
+                         disputed: list[bool] | None = None) -> ObjectsMessage:
+        """``disputed`` (one per row): the speed is withheld although its σ is small."""
         objs = []
         conf = np.asarray(tracked.confidence) if len(tracked) else np.zeros(0)
         # GPS positions and compass bearings of all localised objects in one call each
@@ -1156,9 +1163,10 @@ class EdgePipeline:
                 rec.update({"x_m": float(s.x), "y_m": float(s.y),
                             "pos_std_m": float(min(max(s.pos_std_m, float(pos_std[i])), 1e4))})
                 # a speed the filter does not know (a track just taken up, a filter just
-                # restarted on a jumped fix) is not sent: null, as DESIGN.md has a field
-                # the edge cannot fill yet (NaN σ: the seed-003 baseline gives none)
-                if not s.speed_std_mps > max_std:
+                # restarted on a jumped fix, one whose fixes it is gating) is not sent:
+                # null, as DESIGN.md has a field the edge cannot fill yet (NaN σ: the
+                # seed-003 baseline gives none)
+                if not (s.speed_std_mps > max_std or (disputed is not None and disputed[i])):
                     rec["speed_mps"] = float(min(s.speed_mps, 200.0))
                     if np.isfinite(s.accel_mps2):
                         rec["accel_mps2"] = float(np.clip(s.accel_mps2, -100, 100))

@@ -207,6 +207,10 @@ tracking:
   # heading and acceleration: null, not known yet (a track just taken up, a filter just
   # restarted). null = always sent.
   report_speed_max_std_mps: 1.5
+  # Send the speed of an object whose filter is gating its fixes (they disagree with it
+  # beyond 3 sigma: a track that slid onto another road user, a manoeuvre, outliers).
+  # false: sent without speed, as an unknown one. The safety stage uses it either way.
+  report_disputed_speed: false
 
 safety:
   # How far ahead road users are extrapolated, s (at least the longest TTC threshold).

@@ -161,6 +161,13 @@ class GroundKalman:
     def initialized(self) -> bool:
         return self.x is not None
 
+    @property
+    def disputed(self) -> bool:
+        """True while a run of gated fixes lasts (see ``gate``): the fixes disagree with
+        the state, which is then either fine and the fixes outliers, or wrong (the track
+        took over another road user, the road user manoeuvred) and due a restart."""
+        return self._gated_since is not None
+
     def _r(self, pos_std: float | ArrayLike | None) -> np.ndarray:
         if pos_std is None:
             return np.eye(2) * self.pos_std_m**2

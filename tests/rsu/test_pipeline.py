@@ -623,6 +623,19 @@ def test_a_ground_filter_sure_of_the_wrong_place_starts_again(reset_s) -> None:
         assert off < 0.3, off
 
 
+@pytest.mark.parametrize("report", [False, True])
+def test_a_speed_whose_fixes_the_filter_is_gating_is_not_sent(report) -> None:
+    """After the box's step (frame 50) the fixes are metres from where the filter, sure
+    of a standing car, holds it: it gates them until its restart 0.5 s later. Its speed
+    σ stays small meanwhile, so only ``report_disputed_speed: false`` (the default)
+    withholds that speed, which the filter cannot vouch for."""
+    assert validate_config({}, "test").tracking.report_disputed_speed is False
+    objs, _, _ = _boxes_only_run({"report_disputed_speed": report}, StepDetector(), 62)
+    sent = [row[0].speed_mps is not None for row in objs]
+    assert all(sent[40:50])  # settled, fixes agreeing
+    assert all(sent[50:62]) if report else not any(sent[50:62]), sent[50:62]
+
+
 @pytest.mark.parametrize(("model", "q", "want"), [
     ("ca", None, 1.0), ("ca", 0.3, 0.3), ("cv", None, 2.0), ("imm", None, (0.1, 3.0)),
     ("imm", 2.0, (0.2, 6.0))])

@@ -177,7 +177,7 @@ def test_a_filter_whose_fixes_stay_outside_the_gate_starts_again_at_them(model) 
     4 m away. The gate alone lets it creep (3 m off after 2.4 s); with ``reset_after_s``
     0.5 it starts again at the fixes and is within 0.3 m of them from 0.6 s on. An
     isolated outlier still only nudges a settled filter."""
-    def run(reset: float | None) -> tuple[GroundKalman, list[float]]:
+    def run(reset: float | None) -> tuple[GroundKalman, list[float], list[bool]]:
         rng = np.random.default_rng(3)
         kf = GroundKalman(model, gate=3.0, reset_after_s=reset)
         t = 0.0
@@ -185,19 +185,25 @@ def test_a_filter_whose_fixes_stay_outside_the_gate_starts_again_at_them(model) 
             t = k / FPS
             kf.update(t, rng.normal(0, 0.2, 2), 0.2)
             kf.hold_still()
-        errs = []
+        errs, disputed = [], []
         for _ in range(60):  # the one the track holds now, 4 m behind
             t += 1 / FPS
             kf.update(t, np.array([-4.0, 0.0]) + rng.normal(0, 0.2, 2), 0.2)
+            disputed.append(kf.disputed)
             s = kf.hold_still()
             errs.append(math.hypot(s.x + 4.0, s.y))
-        return kf, errs
+        return kf, errs, disputed
 
-    creep, errs_creep = run(None)
-    reset, errs_reset = run(0.5)
+    creep, errs_creep, disputed_creep = run(None)
+    reset, errs_reset, disputed_reset = run(0.5)
     assert creep.n_resets == 0 and errs_creep[-1] > 2.5, errs_creep[-1]
     assert reset.n_resets == 1
     assert max(errs_reset[int(0.6 * FPS):]) < 0.3, errs_reset
+    # the filter says its fixes disagree with it: from the first fix 4 m off for as long
+    # as the gate holds them off, and until its restart on them
+    assert all(disputed_creep)
+    restart = int(0.5 * FPS)
+    assert all(disputed_reset[:restart]) and not any(disputed_reset[restart + 1:])
     t, s = reset.t, reset.state()
     out = reset.update(t + 1 / FPS, [s.x + 5.0, s.y], 0.2)
     assert reset.n_resets == 1 and abs(out.x - s.x) < 1.0
