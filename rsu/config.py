@@ -244,9 +244,10 @@ class TrackingConfig(BaseModel):
         "peak on a vehicle already tracked would become a duplicate (None: off).",
     )
     new_track_outscore: float | None = Field(
-        1.2, gt=0, le=10, description="... unless it scores at least this many times the "
-        "overlapped box: a second peak is weaker than its vehicle's own, while a vehicle "
-        "in front of a tracked one, less hidden, often scores higher (None: no exception).",
+        1.2, gt=0, le=10, description="A detection that new_track_max_iou would keep from "
+        "starting a track still starts one if it scores at least this many times every box "
+        "it overlaps: a second peak is weaker than its vehicle's own, while a vehicle in "
+        "front of a tracked one, less hidden, often scores higher (None: no exception).",
     )
     lost_max_area_ratio: float | None = Field(
         2.0, gt=1, le=100, description="A lost track is taken up again only by a detection "

@@ -925,7 +925,7 @@ class EdgePipeline:
 
         # a filter whose fixes it is gating does not know its speed (below); the safety
         # stage still extrapolates it: an emergency brake is when fixes disagree most
-        disputed = [tcfg.report_disputed_speed is False
+        disputed = [not tcfg.report_disputed_speed
                     and bool(getattr(self.tracks[int(t)].motion, "disputed", False))
                     for t in tids]
         objects = self._objects_message(frame, tids, classes, tracked, boxes, states,
