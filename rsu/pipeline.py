@@ -923,13 +923,8 @@ class EdgePipeline:
                 warn_list = self.safety.step(users, frame.ts)
         t0 = lap("safety", t0)
 
-        # a filter whose fixes it is gating does not know its speed (below); the safety
-        # stage still extrapolates it: an emergency brake is when fixes disagree most
-        disputed = [not tcfg.report_disputed_speed
-                    and bool(getattr(self.tracks[int(t)].motion, "disputed", False))
-                    for t in tids]
         objects = self._objects_message(frame, tids, classes, tracked, boxes, states,
-                                        pos_std, camera is not None, version, disputed)
+                                        pos_std, camera is not None, version)
         messages: list[Message] = [objects]
         if warn_list:
             warnings_msg = WarningsMessage.model_validate({
@@ -1138,9 +1133,7 @@ class EdgePipeline:
     def _objects_message(self, frame: Frame, tids: np.ndarray, classes: list[str],
                          tracked: Detections, boxes: np.ndarray,
                          states: list[GroundState | None], pos_std: np.ndarray,
-                         calibrated: bool, version: int,
-                         disputed: list[bool] | None = None) -> ObjectsMessage:
-        """``disputed`` (one per row): the speed is withheld although its σ is small."""
+                         calibrated: bool, version: int) -> ObjectsMessage:
         objs = []
         conf = np.asarray(tracked.confidence) if len(tracked) else np.zeros(0)
         # GPS positions and compass bearings of all localised objects in one call each
@@ -1153,6 +1146,7 @@ class EdgePipeline:
                   if self.geo is not None and located else None)
         row_of = {i: k for k, i in enumerate(located)}
         max_std = self.config.tracking.report_speed_max_std_mps or math.inf
+        send_disputed = self.config.tracking.report_disputed_speed
         for i in range(len(tids)):
             s = states[i]
             rec: dict[str, Any] = {"id": int(tids[i]), "class": classes[i],
@@ -1165,8 +1159,12 @@ class EdgePipeline:
                 # a speed the filter does not know (a track just taken up, a filter just
                 # restarted on a jumped fix, one whose fixes it is gating) is not sent:
                 # null, as DESIGN.md has a field the edge cannot fill yet (NaN σ: the
-                # seed-003 baseline gives none)
-                if not (s.speed_std_mps > max_std or (disputed is not None and disputed[i])):
+                # seed-003 baseline gives none). The safety stage still extrapolates a
+                # gated filter's speed: an emergency brake is when fixes disagree most.
+                known = not s.speed_std_mps > max_std
+                if known and not send_disputed:
+                    known = not getattr(self.tracks[int(tids[i])].motion, "disputed", False)
+                if known:
                     rec["speed_mps"] = float(min(s.speed_mps, 200.0))
                     if np.isfinite(s.accel_mps2):
                         rec["accel_mps2"] = float(np.clip(s.accel_mps2, -100, 100))

@@ -205,6 +205,9 @@ class ByteTracker:
         if new_track_max_iou is not None and not 0.0 < new_track_max_iou <= 1.0:
             raise ConfigError(f"new_track_max_iou must be in (0, 1] or None, got "
                               f"{new_track_max_iou}")
+        if new_track_outscore is not None and not new_track_outscore > 0:
+            raise ConfigError(f"new_track_outscore must be > 0 or None, got "
+                              f"{new_track_outscore}")
         if lost_max_area_ratio is not None and not lost_max_area_ratio > 1.0:
             raise ConfigError(f"lost_max_area_ratio must be > 1 or None, got "
                               f"{lost_max_area_ratio}")
@@ -219,9 +222,6 @@ class ByteTracker:
         self.fuse_score = bool(fuse_score)
         self.new_track_max_iou = new_track_max_iou
         self.lost_max_area_ratio = lost_max_area_ratio
-        if new_track_outscore is not None and not new_track_outscore > 0:
-            raise ConfigError(f"new_track_outscore must be > 0 or None, got "
-                              f"{new_track_outscore}")
         self.new_track_outscore = new_track_outscore
         self.kf = BoxKalman()
         self.frame_id = 0
