@@ -37,7 +37,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from calibration.camera import Camera
 from calibration.templates import TEMPLATES, VehicleTemplate
@@ -136,6 +136,14 @@ class Localization:
 
     def __len__(self) -> int:
         return len(self.heading)
+
+    def take(self, rows: NDArray[np.intp]) -> Localization:
+        """The fixes of ``rows`` alone."""
+        return Localization(
+            self.xy[rows], self.heading[rows], self.scale[rows], self.pos_std[rows],
+            self.rmse_px[rows], self.from_keypoints[rows],
+            None if self.cov is None else self.cov[rows],
+            None if self.cost is None else self.cost[rows])
 
 
 def _rot(psi: FloatArray) -> FloatArray:
@@ -538,7 +546,8 @@ def localize(
         pos_sd = np.where(given, pos_sd, 1.0)
     if n == 0:
         z = np.zeros(0)
-        return Localization(np.zeros((0, 2)), z, z, z, z, np.zeros(0, dtype=bool))
+        return Localization(np.zeros((0, 2)), z, z, z, z, np.zeros(0, dtype=bool),
+                            np.zeros((0, 2, 2)), z)
 
     tpl = [templates.get(c) or templates["car"] for c in classes]
     kp3 = np.stack([t.keypoints for t in tpl]).astype(np.float64)
@@ -650,16 +659,51 @@ def class_fits(
     keypoints, so their differences are log-likelihood ratios of the classes' shapes: a
     far bus the class head calls a car keeps its roof high above long-spaced wheels,
     which no car template at any plausible scale reproduces."""
+    n = len(np.asarray(keypoints_px))
+    _, cost, kept = localize_with_class_fits(
+        camera, keypoints_px, scores, None, boxes, np.arange(n), candidates,
+        heading_prior=heading_prior, templates=templates)
+    return cost, kept
+
+
+def localize_with_class_fits(
+    camera: Camera,
+    keypoints_px: FloatArray,
+    scores: FloatArray,
+    classes: Sequence[str] | None,
+    boxes: FloatArray,
+    check: ArrayLike,
+    candidates: Sequence[str],
+    *,
+    heading_prior: FloatArray | None = None,
+    templates: dict[str, VehicleTemplate] | None = None,
+) -> tuple[Localization, FloatArray, NDArray[np.bool_]]:
+    """:func:`localize` of N vehicles with their own ``classes`` and, in the same batch,
+    :func:`class_fits` of the rows ``check`` (C indices into the N) with every candidate.
+
+    One batched fit costs little more than its rows' arithmetic: the edge pipeline's
+    class checks, a separate batch of one or two vehicles, cost as much as the fits of
+    every vehicle in the frame and made the frames that had them the slowest.
+
+    Returns:
+        The N vehicles' :class:`Localization` (``classes`` None: no own fits, an empty
+        one), and the (C, K) costs and kept flags of :func:`class_fits`.
+    """
     kp = np.asarray(keypoints_px, dtype=np.float64)
-    n, k = len(kp), len(candidates)
+    rows_check = np.asarray(check, dtype=np.intp).reshape(-1)
+    k = len(candidates)
     if k == 0:
         raise InputError("class fits: no candidate classes")
-    if n == 0:
-        return np.zeros((0, k)), np.zeros((0, k), dtype=bool)
-    rep = np.repeat(np.arange(n), k)
-    head = None if heading_prior is None else np.asarray(heading_prior, np.float64)[rep]
-    loc = localize(camera, kp[rep], np.asarray(scores, np.float64)[rep], list(candidates) * n,
-                   np.asarray(boxes, np.float64)[rep], heading_prior=head, templates=templates)
+    n = 0 if classes is None else len(classes)
+    if len(rows_check) and (rows_check.min() < 0 or rows_check.max() >= len(kp)):
+        raise InputError(f"class fits: check rows must index the {len(kp)} vehicles")
+    rows = np.r_[np.arange(n), np.repeat(rows_check, k)].astype(np.intp)
+    names = list(classes or []) + list(candidates) * len(rows_check)
+    head = None if heading_prior is None else np.asarray(heading_prior, np.float64)[rows]
+    loc = localize(camera, kp[rows], np.asarray(scores, np.float64)[rows], names,
+                   np.asarray(boxes, np.float64)[rows], heading_prior=head, templates=templates)
     assert loc.cost is not None
-    return loc.cost.reshape(n, k), loc.from_keypoints.reshape(n, k)
+    cost = loc.cost[n:].reshape(len(rows_check), k)
+    kept = loc.from_keypoints[n:].reshape(len(rows_check), k)
+    return loc.take(np.arange(n)), cost, kept
 

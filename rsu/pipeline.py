@@ -38,10 +38,9 @@ from rsu.localize import (
     MIN_SCORE,
     box_agreement,
     box_ground_points,
-    class_fits,
     implied_box,
     in_front_of,
-    localize,
+    localize_with_class_fits,
 )
 from rsu.messages import (
     CalibrationMessage,
@@ -802,10 +801,20 @@ class EdgePipeline:
             # rather than take a box-only fix (10x less precise).
             veh = np.flatnonzero(is_kp & ~deferred)
             if len(veh):
-                loc = localize(camera, kp_xy[veh], kp_score[veh],
-                               [classes[i] if classes[i] in self.templates else "car"
-                                for i in veh], boxes[veh], heading_prior=prior[veh],
-                               templates=dict(self.templates))
+                # Class checks ride in the same batch as the fits (one batch costs little
+                # more than its rows; a second one for a vehicle or two cost as much).
+                cands = [c for c in VEHICLE_CLASSES if c in self.templates]
+                check = np.zeros(0, np.intp)  # positions in veh due a class check
+                if self.config.keypoints.class_from_fit and len(cands) >= 2:
+                    check = np.array([
+                        k for k, i in enumerate(veh) if names[i] in _REFINED_NAMES
+                        and frame.ts - self.tracks[int(tids[i])].last_class_t
+                        >= _CLASS_CHECK_S], np.intp)
+                loc, check_cost, check_kept = localize_with_class_fits(
+                    camera, kp_xy[veh], kp_score[veh],
+                    [classes[i] if classes[i] in self.templates else "car" for i in veh],
+                    boxes[veh], check, cands or ["car"], heading_prior=prior[veh],
+                    templates=dict(self.templates))
                 ground[veh] = loc.xy
                 pos_std[veh] = loc.pos_std
                 body[veh[loc.from_keypoints]] = loc.heading[loc.from_keypoints]
@@ -824,16 +833,16 @@ class EdgePipeline:
                                  t.height_m * info.scale)
                     if loc.from_keypoints[k]:
                         info.body_heading = float(loc.heading[k])
-                if self.config.keypoints.class_from_fit:
+                if len(check):
                     # every vehicle with keypoints enough for a fit, whether the fit of
                     # its current class was kept or fell back to the box: no car template
                     # accepts a far bus's keypoints, and a check only of the kept fits
                     # never heard the bus template that does
                     assert loc.cost is not None  # localize always reports its fits' costs
-                    fitted = np.isfinite(loc.cost)
-                    self._check_classes(camera, frame.ts, tids, veh[fitted],
-                                        names, kp_xy, kp_score, boxes, prior,
-                                        loc.from_keypoints[fitted])
+                    fitted = np.isfinite(loc.cost[check])
+                    self._record_class_checks(frame.ts, tids[veh[check[fitted]]], cands,
+                                              check_cost[fitted], check_kept[fitted],
+                                              loc.from_keypoints[check[fitted]])
             other = np.flatnonzero(~is_kp & ~_touches_border(boxes, self.image_size))
             if len(other):
                 ground[other] = box_ground_points(camera, boxes[other])
@@ -1051,34 +1060,24 @@ class EdgePipeline:
                                                    np.column_stack([uv, score])))
             info.last_obs_t = ts
 
-    def _check_classes(self, camera: Camera, ts: float, tids: np.ndarray, rows: np.ndarray,
-                       names: list[str], kp_xy: np.ndarray, kp_score: np.ndarray,
-                       boxes: np.ndarray, heading_prior: np.ndarray,
-                       own_kept: np.ndarray) -> None:
-        """Fit every class template to the keypoints of the vehicles due a class check
-        (those whose class comes from the keypoint network, at most every
-        ``_CLASS_CHECK_S`` per track) and record each class's shape log-likelihood.
-        ``rows``: the vehicles with keypoints enough for a fit; ``own_kept`` (one per row):
-        whether the fit with its current class was kept. Where it was not, the check
-        counts only if some template's fit is kept: keypoints no template explains (a
-        motion blob over two queued cars) would otherwise make it a bus."""
-        kept_own = dict(zip(rows.tolist(), np.asarray(own_kept, bool).tolist(), strict=True))
-        due = [i for i in rows.tolist() if names[i] in _REFINED_NAMES
-               and ts - self.tracks[int(tids[i])].last_class_t >= _CLASS_CHECK_S]
-        cands = [c for c in VEHICLE_CLASSES if c in self.templates]
-        if not due or len(cands) < 2:
-            return
-        idx = np.array(due)
-        cost, kept = class_fits(camera, kp_xy[idx], kp_score[idx], boxes[idx], cands,
-                                heading_prior=heading_prior[idx],
-                                templates=dict(self.templates))
-        for k, i in enumerate(due):
-            info = self.tracks[int(tids[i])]
+    def _record_class_checks(self, ts: float, tids: np.ndarray, cands: list[str],
+                             cost: np.ndarray, kept: np.ndarray,
+                             own_kept: np.ndarray) -> None:
+        """Record each class's shape log-likelihood for the tracks ``tids`` due a class
+        check (those whose class comes from the keypoint network, at most every
+        ``_CLASS_CHECK_S`` per track; each with keypoints enough for a fit), from the
+        (len(tids), K) ``cost`` and ``kept`` of :func:`rsu.localize.class_fits` over the
+        K ``cands``. ``own_kept`` (one per track): whether the fit with its current class
+        was kept. Where it was not, the check counts only if some template's fit is
+        kept: keypoints no template explains (a motion blob over two queued cars) would
+        otherwise make it a bus."""
+        for k, tid in enumerate(np.asarray(tids).tolist()):
+            info = self.tracks[int(tid)]
             info.last_class_t = ts
             c = cost[k]
             if not np.all(np.isfinite(c)):
                 continue  # too few keypoints for any fit
-            if not kept_own[i] and not kept[k].any():
+            if not own_kept[k] and not kept[k].any():
                 continue  # no template explains these keypoints
             ll = -_CLASS_FIT_WEIGHT * (c - c.min())
             info.add_fit_check({n: float(max(v, -_CLASS_FIT_CAP))

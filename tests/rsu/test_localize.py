@@ -8,7 +8,7 @@ import pytest
 from calibration.camera import Camera
 from calibration.templates import SHAPES
 from rsu.errors import InputError
-from rsu.localize import _rot, class_fits, localize
+from rsu.localize import _rot, class_fits, localize, localize_with_class_fits
 
 
 @pytest.fixture
@@ -180,6 +180,34 @@ def test_class_fits_prefer_the_shape_the_keypoints_come_from(camera) -> None:
     assert kept.shape == cost.shape
     assert np.all(kept[np.arange(4), [cands.index(c) for c in truth]])
 
+
+
+def test_fits_and_class_checks_in_one_batch_match_them_apart(camera) -> None:
+    """The pipeline's single batch (every vehicle's own fit plus the class checks of some)
+    gives what the two separate calls give, to the fits' convergence tolerance (the
+    batched Gauss-Newton stops when its slowest row has converged, so a row may take a
+    step more or less); check rows outside the vehicles are refused."""
+    rng = np.random.default_rng(4)
+    poses = [(-3.5, 25.0, np.pi / 2), (3.5, 40.0, -np.pi / 2), (0.0, 55.0, 0.2)]
+    truth = ["car", "van", "bus"]
+    kp, boxes = synth(camera, poses, truth, rng)
+    scores = np.ones((3, 12))
+    scores[:, [1, 3, 5]] = 0.0
+    cands = ["car", "suv", "van", "pickup", "bus", "truck"]
+    own, cost, kept = localize_with_class_fits(camera, kp, scores, ["car"] * 3, boxes,
+                                               [2, 0], cands)
+    alone = localize(camera, kp, scores, ["car"] * 3, boxes)
+    assert np.allclose(own.xy, alone.xy, atol=1e-3) and np.allclose(own.cost, alone.cost,
+                                                                    rtol=1e-4)
+    assert np.array_equal(own.from_keypoints, alone.from_keypoints)
+    ref_cost, ref_kept = class_fits(camera, kp[[2, 0]], scores[[2, 0]], boxes[[2, 0]], cands)
+    assert np.allclose(cost, ref_cost, rtol=1e-4) and np.array_equal(kept, ref_kept)
+    assert cands[int(np.argmin(cost[0]))] == "bus" and cands[int(np.argmin(cost[1]))] == "car"
+    none_own, c0, _ = localize_with_class_fits(camera, kp, scores, ["car"] * 3, boxes, [],
+                                               cands)
+    assert c0.shape == (0, 6) and len(none_own) == 3
+    with pytest.raises(InputError, match="check rows"):
+        localize_with_class_fits(camera, kp, scores, ["car"] * 3, boxes, [3], cands)
 
 def test_position_prior(camera) -> None:
     """A tight position prior at the truth holds a noisy fit to it; a loose one leaves the

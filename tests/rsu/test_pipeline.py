@@ -380,7 +380,7 @@ def test_a_rejected_fit_counts_as_class_evidence_only_where_some_template_fits()
     the fit of the track's own class was kept."""
     from calibration.camera import Camera
     from calibration.templates import SHAPES
-    from rsu.localize import _rot
+    from rsu.localize import _rot, class_fits
 
     cam = Camera.from_pose(1000.0, 8.0, math.radians(18), math.radians(1), cx=640, cy=360)
     pipe = EdgePipeline(validate_config({"zenoh": {"enabled": False}, **fixed_camera(cam)},
@@ -396,9 +396,9 @@ def test_a_rejected_fit_counts_as_class_evidence_only_where_some_template_fits()
     tids = np.array([1, 2, 3])
     for t in tids:
         pipe._track(int(t), 0.0)
-    pipe._check_classes(cam, 1.0, tids, np.arange(3), ["vehicle"] * 3, kp_xy,
-                        np.ones((3, 12)), boxes, np.full(3, np.nan),
-                        np.array([False, False, True]))
+    cands = ["car", "suv", "van", "pickup", "bus", "truck"]
+    cost, kept = class_fits(cam, kp_xy, np.ones((3, 12)), boxes, cands)
+    pipe._record_class_checks(1.0, tids, cands, cost, kept, np.array([False, False, True]))
     pipe.close()
     bus_info, junk_info, kept_info = (pipe.tracks[int(t)] for t in tids)
     assert bus_info.n_fit_checks == 1
@@ -1000,13 +1000,13 @@ def test_keypoints_on_the_border_a_box_is_cut_by_are_dropped(occluded, dropped,
     cam = Camera.from_pose(1000.0, 8.0, math.radians(18), cx=640, cy=360,
                            image_size=(1280, 720))
     seen = []
-    real = pipeline_module.localize
+    real = pipeline_module.localize_with_class_fits
 
     def spy(camera, kp, scores, *args, **kwargs):
         seen.append(np.array(kp, copy=True))
         return real(camera, kp, scores, *args, **kwargs)
 
-    monkeypatch.setattr(pipeline_module, "localize", spy)
+    monkeypatch.setattr(pipeline_module, "localize_with_class_fits", spy)
     cfg = validate_config({**fixed_camera(cam), "zenoh": {"enabled": False},
                            "keypoints": {"occluded": occluded}}, "test")
     scene = EdgeScene()
