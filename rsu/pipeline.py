@@ -447,13 +447,20 @@ def _half_cores() -> int:
     return max(1, n // 2)
 
 
-#: A box within this fraction of its longer side (2 px at least) of the image border is
+#: A box within this fraction of its longer side (or the floor below) of the image border is
 #: cut by it: the learned detector's boxes of a vehicle running out of the frame stop a
 #: few px short of the border (CenterNet: 1-14 px for a near truck 300 px long, 8 px for
 #: an SUV 164 px long). 0.03 missed those: their box fixes put vehicles leaving below the
 #: picture metres too far (fixed true camera, seed 0's 60 s: position RMSE 10-20 m from
 #: the camera 1.23 → 0.70 m with 0.06).
 BORDER_FRACTION = 0.06
+#: ... or within this fraction of the image's height, whichever is more: a small vehicle
+#: driving in from below the camera has a box a few dozen px tall that stops a heat-map
+#: cell or two short of the border (CenterNet, 8.9 full-frame px a cell at 1280 × 720:
+#: 8-19 px, 8-25 % of the box's height), its box fix 2-5 m too far. Fixed true camera,
+#: seeds 0 / 1 / 2 of the demo: position RMSE 0.89 / 0.80 / 0.98 → 0.84 / 0.73 / 0.91 m,
+#: 1 % of the samples left without a position (their RMSE was 2.8-4.8 m).
+BORDER_FLOOR_FRACTION = 0.025
 #: Keypoints this near (fraction of the box's longer side, 4 px at least) an image edge
 #: that cuts their box are dropped (:func:`_at_cut_edge`; unchanged when the cut test
 #: above widened: the zone was twice the old 0.03 margin).
@@ -471,7 +478,7 @@ def _border_margin(boxes: np.ndarray, fraction: float = BORDER_FRACTION,
 def _cut_sides(boxes: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     """(N, 4) bool: box (N, 4) cut by the left, top, right, bottom image border."""
     w, h = size
-    m = _border_margin(boxes)
+    m = _border_margin(boxes, BORDER_FRACTION, max(2.0, BORDER_FLOOR_FRACTION * h))
     return np.column_stack([boxes[:, 0] <= m, boxes[:, 1] <= m, boxes[:, 2] >= w - m,
                             boxes[:, 3] >= h - m])
 

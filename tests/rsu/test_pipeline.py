@@ -952,6 +952,24 @@ def test_a_box_short_of_the_border_by_a_few_percent_is_cut_and_its_edge_keypoint
     assert edge[2, :2].tolist() == [True, False]
 
 
+def test_a_small_box_stopping_a_heat_map_cell_or_two_short_of_the_border_is_cut() -> None:
+    """A car driving in from below the camera: its 80-px box stops 8-19 px short of the
+    border, beyond 6 % of its size (4.8 px), and its box fix put it 2-5 m too far; within
+    2.5 % of the image's height (18 px at 720, 6 px at 240) a box is cut whatever its
+    size. 24 px short it is whole; in a 320 × 240 picture 12 px short is whole too."""
+    from rsu.pipeline import _cut_sides, _touches_border
+
+    boxes = np.array([[600.0, 622.0, 700.0, 702.0],   # 18 px short: cut
+                      [600.0, 616.0, 700.0, 696.0],   # 24 px short: whole
+                      [1170.0, 300.0, 1264.0, 340.0]])  # 16 px from the right edge: cut
+    np.testing.assert_array_equal(_touches_border(boxes, (1280, 720)), [True, False, True])
+    np.testing.assert_array_equal(_cut_sides(boxes[:1], (1280, 720))[0],
+                                  [False, False, False, True])
+    small = np.array([[100.0, 200.0, 130.0, 228.0],   # 12 px short of 240: whole
+                      [100.0, 205.0, 130.0, 235.0]])  # 5 px short: cut
+    np.testing.assert_array_equal(_touches_border(small, (320, 240)), [False, True])
+
+
 def test_an_suv_box_stopping_8_px_short_of_the_bottom_is_cut() -> None:
     """CenterNet's box of an SUV leaving below the picture (164 px long) stops 8 px short
     of the border: cut (a margin of 6 % of the box, 9.8 px; 3 % gave 4.9 px and a box
@@ -960,7 +978,7 @@ def test_an_suv_box_stopping_8_px_short_of_the_bottom_is_cut() -> None:
 
     size = (1280, 720)
     boxes = np.array([[865.0, 613.0, 1029.0, 712.0],   # 8 px short: cut
-                      [865.0, 603.0, 1029.0, 702.0]])  # 18 px short: whole
+                      [865.0, 597.0, 1029.0, 696.0]])  # 24 px short: whole
     np.testing.assert_array_equal(_touches_border(boxes, size), [True, False])
     kp = np.full((2, 12, 2), np.nan)
     kp[0, :2] = [[900, 711], [900, 709]]  # 9 and 11 px from the bottom edge
@@ -1191,3 +1209,4 @@ def test_the_pipeline_loads_the_keypoint_model_the_detector_asks_for() -> None:
         assert Path(pipe.keypoints.path).name == "keypoints_sim.onnx"
     finally:
         pipe.close()
+
