@@ -695,6 +695,8 @@ def localize_with_class_fits(
     if k == 0:
         raise InputError("class fits: no candidate classes")
     n = 0 if classes is None else len(classes)
+    if classes is not None and n != len(kp):
+        raise InputError(f"localize: {n} classes for {len(kp)} vehicles")
     if len(rows_check) and (rows_check.min() < 0 or rows_check.max() >= len(kp)):
         raise InputError(f"class fits: check rows must index the {len(kp)} vehicles")
     rows = np.r_[np.arange(n), np.repeat(rows_check, k)].astype(np.intp)

@@ -208,6 +208,8 @@ def test_fits_and_class_checks_in_one_batch_match_them_apart(camera) -> None:
     assert c0.shape == (0, 6) and len(none_own) == 3
     with pytest.raises(InputError, match="check rows"):
         localize_with_class_fits(camera, kp, scores, ["car"] * 3, boxes, [3], cands)
+    with pytest.raises(InputError, match="2 classes for 3 vehicles"):
+        localize_with_class_fits(camera, kp, scores, ["car"] * 2, boxes, [0], cands)
 
 def test_position_prior(camera) -> None:
     """A tight position prior at the truth holds a noisy fit to it; a loose one leaves the
