@@ -181,7 +181,6 @@ def test_class_fits_prefer_the_shape_the_keypoints_come_from(camera) -> None:
     assert np.all(kept[np.arange(4), [cands.index(c) for c in truth]])
 
 
-
 def test_fits_and_class_checks_in_one_batch_match_them_apart(camera) -> None:
     """The pipeline's single batch (every vehicle's own fit plus the class checks of some)
     gives what the two separate calls give, to the fits' convergence tolerance (the
@@ -210,6 +209,7 @@ def test_fits_and_class_checks_in_one_batch_match_them_apart(camera) -> None:
         localize_with_class_fits(camera, kp, scores, ["car"] * 3, boxes, [3], cands)
     with pytest.raises(InputError, match="2 classes for 3 vehicles"):
         localize_with_class_fits(camera, kp, scores, ["car"] * 2, boxes, [0], cands)
+
 
 def test_position_prior(camera) -> None:
     """A tight position prior at the truth holds a noisy fit to it; a loose one leaves the

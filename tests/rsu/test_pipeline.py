@@ -953,10 +953,10 @@ def test_a_box_short_of_the_border_by_a_few_percent_is_cut_and_its_edge_keypoint
 
 
 def test_a_small_box_stopping_a_heat_map_cell_or_two_short_of_the_border_is_cut() -> None:
-    """A car driving in from below the camera: its 80-px box stops 8-19 px short of the
-    border, beyond 6 % of its size (4.8 px), and its box fix put it 2-5 m too far; within
-    2.5 % of the image's height (18 px at 720, 6 px at 240) a box is cut whatever its
-    size. 24 px short it is whole; in a 320 × 240 picture 12 px short is whole too."""
+    """A car driving in from below the camera: its 100 × 80 px box stops 8-19 px short of
+    the border, beyond 6 % of its longer side (6 px), and its box fix put it 2-5 m too far;
+    within 2.5 % of the image's height (18 px at 720, 6 px at 240) a box is cut whatever
+    its size. 24 px short it is whole; in a 320 × 240 picture 12 px short is whole too."""
     from rsu.pipeline import _cut_sides, _touches_border
 
     boxes = np.array([[600.0, 622.0, 700.0, 702.0],   # 18 px short: cut
@@ -1209,4 +1209,3 @@ def test_the_pipeline_loads_the_keypoint_model_the_detector_asks_for() -> None:
         assert Path(pipe.keypoints.path).name == "keypoints_sim.onnx"
     finally:
         pipe.close()
-
