@@ -51,6 +51,7 @@ def run_demo(
     detector: str | None = None,
     score_after_s: float = 0.0,
     true_camera: bool = False,
+    report_dir: str | Path | None = None,
 ) -> dict[str, Any]:
     """Run the demo and return its summary (see the module docstring).
 
@@ -68,6 +69,10 @@ def run_demo(
     errors are then zero by construction, and the remaining position, speed and conflict
     errors are the detector's, the tracker's, the keypoints' and the safety stage's alone:
     the run beside a self-calibrated one splits the error between the camera and the rest.
+
+    ``report_dir``: also write the scorer's evidence there (:meth:`rsu.evaluate.Scorer.
+    write_report`: every target conflict with why it was missed, every pair warning with
+    its verdict, every matched object-frame against the truth); summary ``report_files``.
     """
     if detector is None:
         detector = "motion"
@@ -110,7 +115,7 @@ def run_demo(
             "detector": {"spec": detector},
         }, "demo")
         scorer = Scorer(source.sim.camera, conflicts=list(source.sim.conflicts),
-                        score_from_s=float(score_after_s))
+                        score_from_s=float(score_after_s), keep_rows=report_dir is not None)
         sent = {"objects": 0, "warnings": 0}
 
         def on_result(result: Any) -> None:
@@ -159,6 +164,8 @@ def run_demo(
         "archive_files": _archive_files(archive),
         "archive_dir": str(work / "archive") if tmp is None else None,
     }
+    if report_dir is not None:
+        summary["report_files"] = [str(p) for p in scorer.write_report(report_dir)]
     if tmp is not None:
         tmp.cleanup()
     return summary

@@ -30,6 +30,13 @@ then mapped to the truth id it matched most often. Figures:
   true minimum TTC is below ``ttc_s + margin_s`` (or PET below ``pet_s + margin_s``) over
   all warned pairs (of any kind).
 
+  Each target that was not found gets a cause (``missed_by_cause``): ``untracked`` — a
+  road user of the pair was matched to no track in the conflict's window (the detector
+  missed it, or it was hidden); ``not_warned`` — both were tracked there but no pair
+  warning named any of their tracks together in the window; ``other_identities`` — such a
+  warning was raised, but in its frame a track held another road user (an identity switch
+  or a box on two vehicles).
+
   A warning's track ids are mapped to truth ids with that frame's matches (a track's
   majority vote where it is unmatched in that frame), so an identity switch does not carry
   a warning over to the wrong pair. A warning naming a track that never matched a road
@@ -39,9 +46,11 @@ then mapped to the truth id it matched most often. Figures:
 
 from __future__ import annotations
 
+import csv
 import math
 from collections import Counter, defaultdict
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -53,6 +62,15 @@ from rsu.pipeline import FrameResult
 from rsu.sim.truth import PEDESTRIAN_EXTENT_M, ttc_series
 
 _MIN_IOU = 0.3
+_TARGET_COLUMNS = ["kind", "user_a", "user_b", "value_s", "t_s", "found", "cause",
+                   "tracks_a", "tracks_b"]
+_WARNING_COLUMNS = ["t_s", "kind", "track_a", "track_b", "user_a", "user_b",
+                    "true_min_ttc_s", "true_min_pet_s", "verdict"]
+_OBJECT_COLUMNS = ["t_s", "track_id", "user_id", "class", "true_class", "iou", "x_m", "y_m",
+                   "true_x_m", "true_y_m", "range_m", "error_m", "pos_std_m", "speed_mps",
+                   "true_speed_mps"]
+#: A user's matches to one track further apart than this start a new run, s.
+_RUN_GAP_S = 0.5
 
 
 def _in_sight(u: Any) -> bool:
@@ -137,6 +155,13 @@ class Scorer:
     #: matches whose object carries a class, and those whose class is the user's
     class_matches: int = 0
     class_hits: int = 0
+    #: truth id → track id → [first, last] scenario times of its runs of matches (a run
+    #: ends at a gap longer than ``_RUN_GAP_S``): which tracks held a user when
+    user_runs: dict[int, dict[int, list[list[float]]]] = field(
+        default_factory=lambda: defaultdict(lambda: defaultdict(list)))
+    #: keep one row per matched object-frame for :meth:`write_report` (off: memory)
+    keep_rows: bool = False
+    object_rows: list[dict[str, Any]] = field(default_factory=list)
 
     def add(self, result: FrameResult) -> None:
         truth = result.frame.truth
@@ -170,11 +195,17 @@ class Scorer:
                 if prev is not None and prev != int(obj.id):
                     self.id_switches += 1
                 self.last_track[int(u.id)] = int(obj.id)
+                runs = self.user_runs[int(u.id)][int(obj.id)]
+                if runs and t_rel - runs[-1][1] <= _RUN_GAP_S:
+                    runs[-1][1] = t_rel
+                else:
+                    runs.append([t_rel, t_rel])
                 cls = getattr(obj, "cls", None)
                 if cls is not None:
                     self.class_matches += 1
                     self.class_hits += cls == u.cls
                 self.first_seen.setdefault(obj.id, t_rel)
+                row = self._row(t_rel, obj, u, float(iou[r, c])) if self.keep_rows else None
                 if obj.x_m is None or obj.y_m is None:
                     continue
                 txy = scene_xy(self.true_camera, np.asarray(u.xy).reshape(1, 2))[0]
@@ -184,6 +215,10 @@ class Scorer:
                 if obj.speed_mps is not None and t_rel - self.first_seen[obj.id] >= self.settle_s:
                     self.speed_err.append(abs(obj.speed_mps - float(u.speed)))
                     self.speed_near.append(near)
+                if row is not None:
+                    row.update(true_x_m=float(txy[0]), true_y_m=float(txy[1]),
+                               range_m=float(np.hypot(*txy)),
+                               error_m=float(np.hypot(obj.x_m - txy[0], obj.y_m - txy[1])))
         if result.warnings is not None:
             for w in result.warnings.warnings:
                 if len(w.objects) == 2:
@@ -199,6 +234,36 @@ class Scorer:
     def _truth_id(self, track_id: int) -> int | None:
         votes = self.track_votes.get(track_id)
         return votes.most_common(1)[0][0] if votes else None
+
+    def _row(self, t: float, obj: Any, u: Any, iou: float) -> dict[str, Any]:
+        """One matched object-frame for the report (its position columns are filled in
+        by :meth:`add` where the object has a position)."""
+        row: dict[str, Any] = {
+            "t_s": t, "track_id": int(obj.id), "user_id": int(u.id),
+            "class": getattr(obj, "cls", None), "true_class": u.cls, "iou": iou,
+            "x_m": obj.x_m, "y_m": obj.y_m, "true_x_m": None, "true_y_m": None,
+            "range_m": None, "error_m": None, "pos_std_m": getattr(obj, "pos_std_m", None),
+            "speed_mps": obj.speed_mps, "true_speed_mps": float(u.speed),
+        }
+        self.object_rows.append(row)
+        return row
+
+    def _tracks_of(self, user: int, t0: float, t1: float) -> set[int]:
+        """Tracks matched to ``user`` at some time within [t0, t1]."""
+        return {tid for tid, runs in self.user_runs.get(user, {}).items()
+                if any(a <= t1 and b >= t0 for a, b in runs)}
+
+    def _miss_cause(self, pair: tuple[int, int], t: float) -> str:
+        """Why the target conflict of ``pair`` at ``t`` was not found (module docstring)."""
+        lo, hi = t - self.window_s, t + self.window_s
+        held = [self._tracks_of(u, lo, hi) for u in pair]
+        if not held[0] or not held[1]:
+            return "untracked"
+        for _kind, (a, b), _truth, tw in self.warned_frame:
+            if lo <= tw <= hi and ((a in held[0] and b in held[1])
+                                   or (a in held[1] and b in held[0])):
+                return "other_identities"
+        return "not_warned"
 
     def observe(self, t: float, users: list[Any]) -> None:
         """Mark the conflicts observable in a frame at scenario time ``t`` s.
@@ -223,50 +288,110 @@ class Scorer:
                 else:
                     self.hidden.add(key)
 
-    def conflict_scores(self) -> dict[str, Any]:
-        """Recall over observable true conflicts and precision over warned pairs."""
+    def _conflict_table(self) -> dict[str, Any]:
+        """The per-target and per-warning verdicts behind :meth:`conflict_scores` and the
+        report (module docstring)."""
         truth_min: dict[tuple[str, tuple[int, int]], tuple[float, float]] = {}
         for c in self.conflicts:
             key = (c.kind, tuple(sorted(int(i) for i in c.ids)))
             if key not in truth_min or c.value_s < truth_min[key][0]:
                 truth_min[key] = (float(c.value_s), float(c.t))
+
+        def true_min(pair: tuple[int, int]) -> tuple[float, float]:
+            return (truth_min.get(("ttc", pair), (math.inf, 0.0))[0],
+                    truth_min.get(("pet", pair), (math.inf, 0.0))[0])
+
         # warning times per truth pair; unmappable warnings keyed by their tracks
         warned_truth: dict[tuple[int, int], list[float]] = defaultdict(list)
         false_pairs: set[tuple[int, int]] = set()
-        for _kind, tracks, frame_truth, t in self.warned_frame:
+        warning_rows = []
+        for kind, tracks, frame_truth, t in self.warned_frame:
             a, b = (f if f is not None else self._truth_id(p)
                     for f, p in zip(frame_truth, tracks, strict=True))
+            row: dict[str, Any] = {"t_s": t, "kind": kind, "track_a": tracks[0],
+                                   "track_b": tracks[1], "user_a": a, "user_b": b,
+                                   "true_min_ttc_s": None, "true_min_pet_s": None}
+            warning_rows.append(row)
             if a is None or b is None or a == b:
                 false_pairs.add(tracks)
+                row["verdict"] = "no two road users"
                 continue
-            warned_truth[(min(a, b), max(a, b))].append(t)
+            pair = (min(a, b), max(a, b))
+            warned_truth[pair].append(t)
+            v_ttc, v_pet = true_min(pair)
+            row.update(true_min_ttc_s=v_ttc if math.isfinite(v_ttc) else None,
+                       true_min_pet_s=v_pet if math.isfinite(v_pet) else None,
+                       verdict="conflict" if self._is_conflict(v_ttc, v_pet) else "false")
         limit = {"ttc": self.ttc_s, "pet": self.pet_s}
         all_targets = [k for k, (v, _) in truth_min.items() if k[0] in limit and v < limit[k[0]]]
         targets = [k for k in all_targets if k in self.observable
                    and not (k[1][0] in self.pedestrians and k[1][1] in self.pedestrians)]
-        found = sum(
-            1 for key in targets
-            if any(abs(t - truth_min[key][1]) <= self.window_s
-                   for t in warned_truth.get(key[1], []))
-        )
-        good = 0
-        for pair in warned_truth:
-            v_ttc = truth_min.get(("ttc", pair), (math.inf, 0.0))[0]
-            v_pet = truth_min.get(("pet", pair), (math.inf, 0.0))[0]
-            if v_ttc < self.ttc_s + self.margin_s or v_pet < self.pet_s + self.margin_s:
-                good += 1
-        n_warned = len(warned_truth) + len(false_pairs)
+        target_rows = []
+        for key in targets:
+            v, t = truth_min[key]
+            found = any(abs(tw - t) <= self.window_s for tw in warned_truth.get(key[1], []))
+            lo, hi = t - self.window_s, t + self.window_s
+            target_rows.append({
+                "kind": key[0], "user_a": key[1][0], "user_b": key[1][1], "value_s": v,
+                "t_s": t, "found": found,
+                "cause": "" if found else self._miss_cause(key[1], t),
+                "tracks_a": " ".join(map(str, sorted(self._tracks_of(key[1][0], lo, hi)))),
+                "tracks_b": " ".join(map(str, sorted(self._tracks_of(key[1][1], lo, hi)))),
+            })
+        good = sum(1 for pair in warned_truth if self._is_conflict(*true_min(pair)))
+        return {"targets": target_rows, "warnings": warning_rows,
+                "n_unobservable": len(all_targets) - len(targets),
+                "n_hidden": sum(1 for k in all_targets
+                                if k in self.hidden and k not in self.observable),
+                "n_warned": len(warned_truth) + len(false_pairs),
+                "n_false_pairs": len(false_pairs), "n_good": good}
+
+    def _is_conflict(self, v_ttc: float, v_pet: float) -> bool:
+        """A warned pair counts as right: its true minimum TTC or PET near the limits."""
+        return v_ttc < self.ttc_s + self.margin_s or v_pet < self.pet_s + self.margin_s
+
+    def conflict_scores(self) -> dict[str, Any]:
+        """Recall over observable true conflicts and precision over warned pairs."""
+        tab = self._conflict_table()
+        targets = tab["targets"]
+        found = sum(r["found"] for r in targets)
+        causes = Counter({"untracked": 0, "not_warned": 0, "other_identities": 0})
+        causes.update(r["cause"] for r in targets if not r["found"])
+        n_warned = tab["n_warned"]
         return {
             "true_conflicts": len(targets),
-            "unobservable_conflicts": len(all_targets) - len(targets),
-            "hidden_conflicts": sum(1 for k in all_targets
-                                    if k in self.hidden and k not in self.observable),
+            "unobservable_conflicts": tab["n_unobservable"],
+            "hidden_conflicts": tab["n_hidden"],
             "found": found,
             "recall": found / len(targets) if targets else None,
+            "missed_by_cause": dict(causes),
             "warned_pairs": n_warned,
-            "unmatched_warned_pairs": len(false_pairs),
-            "precision": good / n_warned if n_warned else None,
+            "unmatched_warned_pairs": tab["n_false_pairs"],
+            "precision": tab["n_good"] / n_warned if n_warned else None,
         }
+
+    def write_report(self, directory: str | Path) -> list[Path]:
+        """Write the evidence behind the figures as CSV files in ``directory``:
+        ``conflicts.csv`` (each target conflict: found, else why not), ``warnings.csv``
+        (each pair warning with the road users it was mapped to and its verdict) and,
+        when the scorer kept them (``keep_rows``), ``objects.csv`` (each matched
+        object-frame: position and speed against the truth). Returns the paths."""
+        out = Path(directory)
+        out.mkdir(parents=True, exist_ok=True)
+        tab = self._conflict_table()
+        tables = {"conflicts.csv": (tab["targets"], _TARGET_COLUMNS),
+                  "warnings.csv": (tab["warnings"], _WARNING_COLUMNS)}
+        if self.keep_rows:
+            tables["objects.csv"] = (self.object_rows, _OBJECT_COLUMNS)
+        paths = []
+        for name, (rows, columns) in tables.items():
+            path = out / name
+            with path.open("w", newline="") as fh:
+                w = csv.DictWriter(fh, fieldnames=columns)
+                w.writeheader()
+                w.writerows(rows)
+            paths.append(path)
+        return paths
 
     def calibration_errors(self, camera: Camera | None) -> dict[str, float | None]:
         if camera is None:

@@ -30,6 +30,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "self-calibrating: the errors left are the detector's, tracker's, "
                         "keypoints' and safety stage's alone (calibration errors 0)")
     p.add_argument("--keep", metavar="DIR", help="keep the archive and edge store in DIR")
+    p.add_argument("--report", metavar="DIR",
+                   help="write the scoring's evidence to DIR as CSV: each true conflict "
+                        "(found, else why not), each pair warning (right or false), each "
+                        "matched object-frame (position and speed against the truth)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=run)
 
@@ -53,7 +57,8 @@ def run(args: argparse.Namespace) -> int:
                        f"got {args.score_after}")
     s = run_demo(args.duration, scenario=args.scenario, seed=args.seed, workdir=args.keep,
                  detector=args.detector, score_after_s=args.score_after,
-                 realtime=not args.every_frame, true_camera=args.true_camera)
+                 realtime=not args.every_frame, true_camera=args.true_camera,
+                 report_dir=args.report)
     if args.json:
         emit_json(s)
         return 0
@@ -79,6 +84,8 @@ def run(args: argparse.Namespace) -> int:
                                    f"(recall {_fmt(c['recall'])}, precision "
                                    f"{_fmt(c['precision'])}; {c['hidden_conflicts']} "
                                    f"with a hidden road user not counted)"),
+        ("missed conflicts by cause", ", ".join(
+            f"{k.replace('_', ' ')} {v}" for k, v in c["missed_by_cause"].items())),
         ("objects sent / received", f"{s['objects_sent']} / {s['objects_received']}"),
         ("warnings sent / received", f"{s['warnings_sent']} / {s['warnings_received']}"),
         ("archive files", str(len(s["archive_files"]))),

@@ -9,9 +9,13 @@ regression anywhere in the chain shows here.
 
 from __future__ import annotations
 
+import csv
 import json
+import math
 import subprocess
 import sys
+from collections import Counter
+from pathlib import Path
 
 import pytest
 
@@ -62,12 +66,13 @@ def test_demo_every_frame_is_reproducible() -> None:
     assert {k: runs[0][k] for k in keys} == {k: runs[1][k] for k in keys}
 
 
-def test_demo_with_the_true_camera_scores_the_stages_after_the_calibration() -> None:
+def test_demo_with_the_true_camera_scores_the_stages_after_the_calibration(tmp_path) -> None:
     # the self-calibration's share of the error removed: zero calibration error, and the
     # positions of the same 20 s of traffic better than the self-calibrated run's, whose
     # camera is from its first 13 vehicles (measured: 0.83 against 1.81 m)
     runs = {cam: _demo("--duration", "20", "--every-frame", "--detector", "centernet",
-                       *(["--true-camera"] if cam == "true" else []))
+                       *(["--true-camera", "--report", str(tmp_path)] if cam == "true"
+                         else []))
             for cam in ("true", "self")}
     t, s = runs["true"], runs["self"]
     assert t["camera"] == "true" and s["camera"] == "self"
@@ -77,3 +82,19 @@ def test_demo_with_the_true_camera_scores_the_stages_after_the_calibration() -> 
     assert t["frames_processed"] == s["frames_processed"] == 600
     assert t["position_rmse_m"] < s["position_rmse_m"], (t, s)
     assert t["objects_received"] == t["objects_sent"] > 0
+    # --report: the evidence files give back the summary's figures
+    assert sorted(Path(p).name for p in t["report_files"]) == [
+        "conflicts.csv", "objects.csv", "warnings.csv"]
+    with (tmp_path / "conflicts.csv").open() as fh:
+        targets = list(csv.DictReader(fh))
+    c = t["conflicts"]
+    assert len(targets) == c["true_conflicts"]
+    assert sum(r["found"] == "True" for r in targets) == c["found"]
+    assert Counter(r["cause"] for r in targets if r["found"] == "False") == Counter(
+        {k: v for k, v in c["missed_by_cause"].items() if v})
+    with (tmp_path / "objects.csv").open() as fh:
+        err = [float(r["error_m"]) for r in csv.DictReader(fh)
+               if r["error_m"] and float(r["range_m"]) <= 60.0]
+    assert len(err) == t["position_samples"]
+    assert math.sqrt(sum(e * e for e in err) / len(err)) == pytest.approx(
+        t["position_rmse_m"], rel=1e-9)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 from types import SimpleNamespace
 
 import numpy as np
@@ -220,3 +221,42 @@ def test_class_accuracy_is_the_share_of_matches_with_the_users_class() -> None:
                   warnings=None))
     # three matches carry a class, two of them the user's; the unclassed one is not counted
     assert sc.summary(None)["class_accuracy"] == pytest.approx(2 / 3)
+
+
+def test_each_missed_conflict_gets_its_cause_and_the_report_lists_them(tmp_path) -> None:
+    """Four PET targets at t = 5 (each pair in view and in sight throughout):
+    (1, 2) warned on its tracks: found; (3, 4): no track ever held user 3 — untracked;
+    (5, 6): both tracked, never warned — not warned; (7, 8): their tracks 17 and 18 were
+    warned about at t = 5, but in that frame track 17 held user 9 (a switch): the warning
+    went to the pair (8, 9) — other identities."""
+    conflicts = [conflict(a, b, 1.0, 5.0, kind="pet") for a, b in ((1, 2), (3, 4), (5, 6), (7, 8))]
+    s = Scorer(None, conflicts=conflicts, keep_rows=True)  # type: ignore[arg-type]
+    users = [1, 2, 3, 4, 5, 6, 7, 8, 9]
+    for t in range(11):
+        tracks: dict[int, int | None] = {11: 1, 12: 2, 14: 4, 15: 5, 16: 6, 18: 8}
+        tracks.update({17: 9, 19: 7} if t == 5 else {17: 7, 19: 9})
+        w = [("pet", (11, 12)), ("pet", (17, 18))] if t == 5 else []
+        s.add(frame(float(t), users, tracks, w))  # type: ignore[arg-type]
+    c = s.conflict_scores()
+    assert (c["true_conflicts"], c["found"]) == (4, 1)
+    assert c["missed_by_cause"] == {"untracked": 1, "not_warned": 1, "other_identities": 1}
+    # the (8, 9) pair is no conflict: precision 1 of 2
+    assert (c["warned_pairs"], c["precision"]) == (2, 0.5)
+
+    paths = {p.name: p for p in s.write_report(tmp_path)}
+    assert set(paths) == {"conflicts.csv", "warnings.csv", "objects.csv"}
+    with paths["conflicts.csv"].open() as fh:
+        rows = {(r["user_a"], r["user_b"]): r for r in csv.DictReader(fh)}
+    assert {k: (r["found"], r["cause"]) for k, r in rows.items()} == {
+        ("1", "2"): ("True", ""), ("3", "4"): ("False", "untracked"),
+        ("5", "6"): ("False", "not_warned"), ("7", "8"): ("False", "other_identities")}
+    assert (rows[("7", "8")]["tracks_a"], rows[("3", "4")]["tracks_a"]) == ("17 19", "")
+    with paths["warnings.csv"].open() as fh:
+        got = [(r["track_a"], r["track_b"], r["user_a"], r["user_b"], r["verdict"])
+               for r in csv.DictReader(fh)]
+    assert got == [("11", "12", "1", "2", "conflict"), ("17", "18", "9", "8", "false")]
+    with paths["objects.csv"].open() as fh:
+        assert len(list(csv.DictReader(fh))) == s.matches == 11 * 8
+    # without kept rows there is no objects.csv
+    s.keep_rows = False
+    assert {p.name for p in s.write_report(tmp_path / "b")} == {"conflicts.csv", "warnings.csv"}
