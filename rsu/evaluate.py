@@ -31,8 +31,10 @@ then mapped to the truth id it matched most often. Figures:
   all warned pairs (of any kind).
 
   Each target that was not found gets a cause (``missed_by_cause``): ``untracked`` — a
-  road user of the pair was matched to no track in the conflict's window (the detector
-  missed it, or it was hidden); ``not_warned`` — both were tracked there but no pair
+  road user of the pair was matched to no track while the conflict was observable (from
+  the first to the last frame in which it was: the detector missed the user, or it was
+  all but hidden); ``one_track`` — one track held both users then (a box on two
+  vehicles); ``not_warned`` — both were tracked then but no pair
   warning named any of their tracks together in the window; ``other_identities`` — such a
   warning was raised, but in its frame a track held another road user (an identity switch
   or a box on two vehicles).
@@ -64,7 +66,7 @@ from rsu.sim.truth import PEDESTRIAN_EXTENT_M, ttc_series
 _MIN_IOU = 0.3
 _TARGET_COLUMNS = ["kind", "user_a", "user_b", "value_s", "t_s", "found", "cause",
                    "tracks_a", "tracks_b"]
-_WARNING_COLUMNS = ["t_s", "kind", "track_a", "track_b", "user_a", "user_b",
+_WARNING_COLUMNS = ["t_s", "kind", "track_a", "track_b", "user_a", "user_b", "range_m",
                     "true_min_ttc_s", "true_min_pet_s", "verdict"]
 _OBJECT_COLUMNS = ["t_s", "track_id", "user_id", "class", "true_class", "iou", "x_m", "y_m",
                    "true_x_m", "true_y_m", "range_m", "error_m", "pos_std_m", "speed_mps",
@@ -140,8 +142,13 @@ class Scorer:
     warned_frame: list[tuple[str, tuple[int, int], tuple[int | None, int | None], float]] = (
         field(default_factory=list)
     )
+    #: per warning of ``warned_frame``: the farther of its two objects' reported ranges
+    #: from the camera, m (None: one had no position)
+    warned_range: list[float | None] = field(default_factory=list)
     #: conflict keys (kind, sorted ids) seen observable so far (see the module docstring)
     observable: set[tuple[str, tuple[int, int]]] = field(default_factory=set)
+    #: conflict key → [first, last] scenario times of the frames in which it was observable
+    observable_span: dict[tuple[str, tuple[int, int]], list[float]] = field(default_factory=dict)
     #: conflict keys that were in the frame while they mattered but with a road user hidden
     hidden: set[tuple[str, tuple[int, int]]] = field(default_factory=set)
     pedestrians: set[int] = field(default_factory=set)
@@ -220,6 +227,9 @@ class Scorer:
                                range_m=float(np.hypot(*txy)),
                                error_m=float(np.hypot(obj.x_m - txy[0], obj.y_m - txy[1])))
         if result.warnings is not None:
+            reported = {int(o.id): float(np.hypot(o.x_m, o.y_m))
+                        for o in result.objects.objects
+                        if o.x_m is not None and o.y_m is not None}
             for w in result.warnings.warnings:
                 if len(w.objects) == 2:
                     kind = "pet" if w.kind == "pet" else "ttc" if w.kind in (
@@ -230,6 +240,9 @@ class Scorer:
                         self.warned_frame.append(
                             (kind, (a, b), (frame_ids.get(a), frame_ids.get(b)), t_rel)
                         )
+                        ra, rb = reported.get(a), reported.get(b)
+                        self.warned_range.append(
+                            max(ra, rb) if ra is not None and rb is not None else None)
 
     def _truth_id(self, track_id: int) -> int | None:
         votes = self.track_votes.get(track_id)
@@ -253,12 +266,18 @@ class Scorer:
         return {tid for tid, runs in self.user_runs.get(user, {}).items()
                 if any(a <= t1 and b >= t0 for a, b in runs)}
 
-    def _miss_cause(self, pair: tuple[int, int], t: float) -> str:
-        """Why the target conflict of ``pair`` at ``t`` was not found (module docstring)."""
+    def _miss_cause(self, key: tuple[str, tuple[int, int]], t: float) -> str:
+        """Why the target conflict ``key`` (kind, pair) at ``t`` was not found (module
+        docstring)."""
+        pair = key[1]
+        first, last = self.observable_span.get(key, (t, t))
+        during = [self._tracks_of(u, first - _RUN_GAP_S, last + _RUN_GAP_S) for u in pair]
+        if not during[0] or not during[1]:
+            return "untracked"
+        if during[0] & during[1]:
+            return "one_track"
         lo, hi = t - self.window_s, t + self.window_s
         held = [self._tracks_of(u, lo, hi) for u in pair]
-        if not held[0] or not held[1]:
-            return "untracked"
         for _kind, (a, b), _truth, tw in self.warned_frame:
             if lo <= tw <= hi and ((a in held[0] and b in held[1])
                                    or (a in held[1] and b in held[0])):
@@ -277,7 +296,7 @@ class Scorer:
         for c in self.conflicts:
             a, b = (int(k) for k in c.ids)
             key = (c.kind, (min(a, b), max(a, b)))
-            if key in self.observable or abs(float(c.t) - t) > self.window_s:
+            if abs(float(c.t) - t) > self.window_s:
                 continue
             ua, ub = by_id.get(a), by_id.get(b)
             if ua is None or ub is None:
@@ -285,6 +304,8 @@ class Scorer:
             if c.kind != "ttc" or _true_ttc(ua, ub) < self.ttc_s:
                 if _in_sight(ua) and _in_sight(ub):
                     self.observable.add(key)
+                    span = self.observable_span.setdefault(key, [t, t])
+                    span[0], span[1] = min(span[0], t), max(span[1], t)
                 else:
                     self.hidden.add(key)
 
@@ -305,12 +326,14 @@ class Scorer:
         warned_truth: dict[tuple[int, int], list[float]] = defaultdict(list)
         false_pairs: set[tuple[int, int]] = set()
         warning_rows = []
-        for kind, tracks, frame_truth, t in self.warned_frame:
+        for (kind, tracks, frame_truth, t), rng in zip(self.warned_frame, self.warned_range,
+                                                        strict=True):
             a, b = (f if f is not None else self._truth_id(p)
                     for f, p in zip(frame_truth, tracks, strict=True))
             row: dict[str, Any] = {"t_s": t, "kind": kind, "track_a": tracks[0],
                                    "track_b": tracks[1], "user_a": a, "user_b": b,
-                                   "true_min_ttc_s": None, "true_min_pet_s": None}
+                                   "range_m": rng, "true_min_ttc_s": None,
+                                   "true_min_pet_s": None}
             warning_rows.append(row)
             if a is None or b is None or a == b:
                 false_pairs.add(tracks)
@@ -334,7 +357,7 @@ class Scorer:
             target_rows.append({
                 "kind": key[0], "user_a": key[1][0], "user_b": key[1][1], "value_s": v,
                 "t_s": t, "found": found,
-                "cause": "" if found else self._miss_cause(key[1], t),
+                "cause": "" if found else self._miss_cause(key, t),
                 "tracks_a": " ".join(map(str, sorted(self._tracks_of(key[1][0], lo, hi)))),
                 "tracks_b": " ".join(map(str, sorted(self._tracks_of(key[1][1], lo, hi)))),
             })
@@ -355,7 +378,8 @@ class Scorer:
         tab = self._conflict_table()
         targets = tab["targets"]
         found = sum(r["found"] for r in targets)
-        causes = Counter({"untracked": 0, "not_warned": 0, "other_identities": 0})
+        causes = Counter({"untracked": 0, "one_track": 0, "not_warned": 0,
+                          "other_identities": 0})
         causes.update(r["cause"] for r in targets if not r["found"])
         n_warned = tab["n_warned"]
         return {

@@ -98,3 +98,8 @@ def test_demo_with_the_true_camera_scores_the_stages_after_the_calibration(tmp_p
     assert len(err) == t["position_samples"]
     assert math.sqrt(sum(e * e for e in err) / len(err)) == pytest.approx(
         t["position_rmse_m"], rel=1e-9)
+    with (tmp_path / "warnings.csv").open() as fh:
+        warned = list(csv.DictReader(fh))
+    assert len(warned) >= c["warned_pairs"] > 0
+    ranges = [float(r["range_m"]) for r in warned if r["range_m"]]
+    assert ranges and all(0.0 <= r <= 1000.0 for r in ranges)

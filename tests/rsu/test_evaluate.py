@@ -228,18 +228,22 @@ def test_each_missed_conflict_gets_its_cause_and_the_report_lists_them(tmp_path)
     (1, 2) warned on its tracks: found; (3, 4): no track ever held user 3 — untracked;
     (5, 6): both tracked, never warned — not warned; (7, 8): their tracks 17 and 18 were
     warned about at t = 5, but in that frame track 17 held user 9 (a switch): the warning
-    went to the pair (8, 9) — other identities."""
-    conflicts = [conflict(a, b, 1.0, 5.0, kind="pet") for a, b in ((1, 2), (3, 4), (5, 6), (7, 8))]
+    went to the pair (8, 9) — other identities; (20, 21): track 30 held one, then the
+    other, frame by frame (a box on both) — one track."""
+    pairs = ((1, 2), (3, 4), (5, 6), (7, 8), (20, 21))
+    conflicts = [conflict(a, b, 1.0, 5.0, kind="pet") for a, b in pairs]
     s = Scorer(None, conflicts=conflicts, keep_rows=True)  # type: ignore[arg-type]
-    users = [1, 2, 3, 4, 5, 6, 7, 8, 9]
+    users = [1, 2, 3, 4, 5, 6, 7, 8, 9, 20, 21]
     for t in range(11):
-        tracks: dict[int, int | None] = {11: 1, 12: 2, 14: 4, 15: 5, 16: 6, 18: 8}
+        tracks: dict[int, int | None] = {11: 1, 12: 2, 14: 4, 15: 5, 16: 6, 18: 8,
+                                         30: 20 if t % 2 else 21}
         tracks.update({17: 9, 19: 7} if t == 5 else {17: 7, 19: 9})
         w = [("pet", (11, 12)), ("pet", (17, 18))] if t == 5 else []
         s.add(frame(float(t), users, tracks, w))  # type: ignore[arg-type]
     c = s.conflict_scores()
-    assert (c["true_conflicts"], c["found"]) == (4, 1)
-    assert c["missed_by_cause"] == {"untracked": 1, "not_warned": 1, "other_identities": 1}
+    assert (c["true_conflicts"], c["found"]) == (5, 1)
+    assert c["missed_by_cause"] == {"untracked": 1, "one_track": 1, "not_warned": 1,
+                                    "other_identities": 1}
     # the (8, 9) pair is no conflict: precision 1 of 2
     assert (c["warned_pairs"], c["precision"]) == (2, 0.5)
 
@@ -249,14 +253,35 @@ def test_each_missed_conflict_gets_its_cause_and_the_report_lists_them(tmp_path)
         rows = {(r["user_a"], r["user_b"]): r for r in csv.DictReader(fh)}
     assert {k: (r["found"], r["cause"]) for k, r in rows.items()} == {
         ("1", "2"): ("True", ""), ("3", "4"): ("False", "untracked"),
-        ("5", "6"): ("False", "not_warned"), ("7", "8"): ("False", "other_identities")}
+        ("5", "6"): ("False", "not_warned"), ("7", "8"): ("False", "other_identities"),
+        ("20", "21"): ("False", "one_track")}
     assert (rows[("7", "8")]["tracks_a"], rows[("3", "4")]["tracks_a"]) == ("17 19", "")
     with paths["warnings.csv"].open() as fh:
-        got = [(r["track_a"], r["track_b"], r["user_a"], r["user_b"], r["verdict"])
+        got = [(r["track_a"], r["track_b"], r["user_a"], r["user_b"], r["range_m"], r["verdict"])
                for r in csv.DictReader(fh)]
-    assert got == [("11", "12", "1", "2", "conflict"), ("17", "18", "9", "8", "false")]
+    # (these objects carry no positions, so no range)
+    assert got == [("11", "12", "1", "2", "", "conflict"), ("17", "18", "9", "8", "", "false")]
     with paths["objects.csv"].open() as fh:
-        assert len(list(csv.DictReader(fh))) == s.matches == 11 * 8
+        assert len(list(csv.DictReader(fh))) == s.matches == 11 * 9
     # without kept rows there is no objects.csv
     s.keep_rows = False
     assert {p.name for p in s.write_report(tmp_path / "b")} == {"conflicts.csv", "warnings.csv"}
+
+
+def test_a_user_tracked_only_before_and_after_its_conflict_is_untracked() -> None:
+    """Car 1 closes on car 2 (true TTC 1.55 s) only from t = 4 to 6; before and after it
+    stands (TTC ∞). Its track holds it then but loses it from 4 to 6: tracked within the
+    conflict's 3-s window, yet not while the conflict was there to see — untracked. With
+    the track through 4-6 the miss is the safety stage's: not warned."""
+    for lost in (True, False):
+        s = Scorer(None, conflicts=[conflict(1, 2, 1.55, 5.0)], window_s=3.0)  # type: ignore[arg-type]
+        for t in range(11):
+            closing = 4 <= t <= 6
+            tracks: dict[int, int | None] = {12: 2} if (lost and closing) else {11: 1, 12: 2}
+            f = frame(float(t), [1, 2], tracks)
+            f.frame.truth.users[0].speed = 10.0 if closing else 0.0
+            s.add(f)  # type: ignore[arg-type]
+        c = s.conflict_scores()
+        assert c["true_conflicts"] == 1 and s.observable_span[("ttc", (1, 2))] == [4.0, 6.0]
+        assert c["missed_by_cause"] == {"untracked": int(lost), "one_track": 0,
+                                        "not_warned": int(not lost), "other_identities": 0}
