@@ -326,8 +326,10 @@ class Scorer:
         warned_truth: dict[tuple[int, int], list[float]] = defaultdict(list)
         false_pairs: set[tuple[int, int]] = set()
         warning_rows = []
-        for (kind, tracks, frame_truth, t), rng in zip(self.warned_frame, self.warned_range,
-                                                        strict=True):
+        # (warnings appended to warned_frame by hand, as the truth-state test does, have
+        # no range)
+        ranges = self.warned_range + [None] * (len(self.warned_frame) - len(self.warned_range))
+        for (kind, tracks, frame_truth, t), rng in zip(self.warned_frame, ranges, strict=True):
             a, b = (f if f is not None else self._truth_id(p)
                     for f, p in zip(frame_truth, tracks, strict=True))
             row: dict[str, Any] = {"t_s": t, "kind": kind, "track_a": tracks[0],
