@@ -91,6 +91,8 @@ def run(args: argparse.Namespace) -> int:
         ("archive files", str(len(s["archive_files"]))),
         ("latency p99 (frame -> publish)", _fmt(s["latency_p99_ms"], " ms", 1)),
     ]
+    if s.get("report_files"):
+        rows.append(("report (CSV)", ", ".join(s["report_files"])))
     width = max(len(r[0]) for r in rows)
     scored = (f", scored from {s['score_after_s']:.0f} s" if s["score_after_s"] else "")
     scored += "" if s.get("realtime", True) else ", every frame"
