@@ -572,6 +572,7 @@ class EdgePipeline:
                                          dark_threshold=c.preprocess.dark_luminance)
         self.stabilizer = Stabilizer() if c.preprocess.stabilize else None
         self.tracker = ByteTracker(**_track_thresholds(detector, c.tracking),
+                                   max_lost_s=c.tracking.max_age_s,
                                    new_track_max_iou=c.tracking.new_track_max_iou,
                                    lost_max_area_ratio=c.tracking.lost_max_area_ratio,
                                    new_track_outscore=c.tracking.new_track_outscore)
@@ -707,7 +708,7 @@ class EdgePipeline:
             return now
 
         t0 = t_all
-        tracked = self.tracker.update(dets)
+        tracked = self.tracker.update(dets, frame.ts)
         t0 = lap("track", t0)
 
         n = len(tracked)

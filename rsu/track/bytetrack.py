@@ -39,6 +39,7 @@ The output is the input :class:`Detections` rows claimed by confirmed tracks, wi
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 from enum import Enum
 
@@ -47,7 +48,7 @@ from numpy.typing import NDArray
 from scipy.optimize import linear_sum_assignment
 
 from rsu.detections import Detections, box_iou
-from rsu.errors import ConfigError
+from rsu.errors import ConfigError, InputError
 
 log = logging.getLogger(__name__)
 
@@ -168,7 +169,10 @@ class ByteTracker:
         match_iou: minimum (score-fused) IoU in stage one and for tentative tracks.
         low_match_iou: minimum IoU in stage two.
         max_lost_frames: frames a lost track keeps predicting before it is removed
-            (ByteTrack's track buffer; ~1 s at 30 fps).
+            (ByteTrack's track buffer; ~1 s at 30 fps) ...
+        max_lost_s: ... or, when set and :meth:`update` is given the frame times, this
+            many seconds whatever the frame rate (a 60 fps camera would otherwise keep a
+            lost track half as long as a 30 fps one).
         fuse_score: multiply IoU by detection confidence in stage one (ByteTrack default).
         new_track_max_iou: an unmatched detection overlapping a box claimed by a confirmed
             track this frame by this IoU or more starts no track (None: no such rule) ...
@@ -187,6 +191,7 @@ class ByteTracker:
         match_iou: float = 0.2,
         low_match_iou: float = 0.5,
         max_lost_frames: int = 30,
+        max_lost_s: float | None = None,
         fuse_score: bool = True,
         new_track_max_iou: float | None = None,
         lost_max_area_ratio: float | None = None,
@@ -202,6 +207,8 @@ class ByteTracker:
                 raise ConfigError(f"{name} must be in (0, 1], got {v}")
         if max_lost_frames < 0:
             raise ConfigError(f"max_lost_frames must be >= 0, got {max_lost_frames}")
+        if max_lost_s is not None and not (math.isfinite(max_lost_s) and max_lost_s >= 0):
+            raise ConfigError(f"max_lost_s must be finite and >= 0 or None, got {max_lost_s}")
         if new_track_max_iou is not None and not 0.0 < new_track_max_iou <= 1.0:
             raise ConfigError(f"new_track_max_iou must be in (0, 1] or None, got "
                               f"{new_track_max_iou}")
@@ -219,6 +226,10 @@ class ByteTracker:
         self.match_iou = float(match_iou)
         self.low_match_iou = float(low_match_iou)
         self.max_lost_frames = int(max_lost_frames)
+        self.max_lost_s = None if max_lost_s is None else float(max_lost_s)
+        #: time of each frame given to :meth:`update` so far, by frame index (those with
+        #: a time; the lost-track test looks up a track's last frame here)
+        self._frame_t: dict[int, float] = {}
         self.fuse_score = bool(fuse_score)
         self.new_track_max_iou = new_track_max_iou
         self.lost_max_area_ratio = lost_max_area_ratio
@@ -281,14 +292,19 @@ class ByteTracker:
             t.hits += 1
             t.last_frame = self.frame_id
 
-    def update(self, detections: Detections) -> Detections:
+    def update(self, detections: Detections, time_s: float | None = None) -> Detections:
         """Associate one frame's ``detections``; the rows claimed by confirmed tracks.
+        ``time_s``: the frame's time (with ``max_lost_s``, lost tracks expire by it).
 
         Returns:
             :class:`Detections` (a subset of the input rows, in input order) with
             ``tracker_id`` set.
         """
         self.frame_id += 1
+        if time_s is not None and self.max_lost_s is not None:
+            if not math.isfinite(time_s):
+                raise InputError(f"ByteTracker.update: frame time must be finite, got {time_s}")
+            self._frame_t[self.frame_id] = float(time_s)
         boxes = detections.xyxy.astype(np.float64)
         conf = detections.confidence.astype(np.float64)
         classes = detections.class_id
@@ -372,10 +388,23 @@ class ByteTracker:
                 assigned[d] = t.track_id
             self._tracks.append(t)
 
-        for t in self._tracks:
-            if t.state is TrackState.LOST and self.frame_id - t.last_frame > self.max_lost_frames:
-                t.state = TrackState.REMOVED
-        self._tracks = [t for t in self._tracks if t.state is not TrackState.REMOVED]
+        now = self._frame_t.get(self.frame_id)
+        for tr in self._tracks:
+            if tr.state is not TrackState.LOST:
+                continue
+            seen = self._frame_t.get(tr.last_frame)
+            if now is not None and seen is not None:
+                assert self.max_lost_s is not None  # times are kept only with it
+                # (a millisecond's slack: a buffer of 1 s at 30 fps ends where 30 frames do)
+                gone = now - seen > self.max_lost_s + 1e-3
+            else:
+                gone = self.frame_id - tr.last_frame > self.max_lost_frames
+            if gone:
+                tr.state = TrackState.REMOVED
+        self._tracks = [tr for tr in self._tracks if tr.state is not TrackState.REMOVED]
+        live = {tr.last_frame for tr in self._tracks}
+        for k in [k for k in self._frame_t if k != self.frame_id and k not in live]:
+            del self._frame_t[k]
 
         claimed = assigned > 0
         return detections[claimed].with_tracker_id(assigned[claimed])

@@ -89,6 +89,25 @@ def test_short_track_buffer_loses_occluded_objects(buffer, switches):
     assert metrics.id_switches == switches
 
 
+
+@pytest.mark.parametrize(("fps", "max_lost_s", "switches"),
+                         [(60, 0.5, 0), (60, 0.25, 1), (30, 0.5, 1), (30, 1.0, 0)])
+def test_a_lost_track_lives_for_seconds_whatever_the_frame_rate(fps, max_lost_s, switches):
+    """With frame times, the buffer is ``max_lost_s`` seconds: C's 20 hidden frames are
+    0.33 s at 60 fps and 0.67 s at 30, B's 11 are 0.18 / 0.37 s. (The frame buffer is set
+    to 15 frames, which alone would lose C.) Without times the frame count decides."""
+    frames = _scenario(0)
+    tracker = ByteTracker(max_lost_frames=15, max_lost_s=max_lost_s)
+    out = []
+    for k, (det, _) in enumerate(frames):
+        tr = tracker.update(det, 1000.0 + k / fps)
+        out.append(FrameBoxes(tr.tracker_id, tr.xyxy))
+    assert clear_mot([t for _, t in frames], out).id_switches == switches
+    untimed, _ = _run(ByteTracker(max_lost_frames=15, max_lost_s=max_lost_s), frames)
+    assert untimed.id_switches == 1
+    with pytest.raises(ConfigError, match="max_lost_s"):
+        ByteTracker(max_lost_s=-1.0)
+
 def test_second_stage_keeps_low_confidence_detections():
     """Without ByteTrack's low-confidence stage (low_threshold = high_threshold) D's 11
     low-confidence frames go unreported; with it they keep D's id."""
