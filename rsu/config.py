@@ -225,7 +225,9 @@ class TrackingConfig(BaseModel):
         "filter: white-noise jerk (ca, m²/s⁵) or acceleration (cv, m²/s³); for imm a factor "
         "on its two models' (cv 0.1, ca 3.0); None: the filter's default (ca 1.0, cv 2.0).",
     )
-    max_age_s: float = Field(1.0, gt=0, le=30, description="Drop a lost track after this, s.")
+    max_age_s: float = Field(
+        1.0, gt=0, le=30, description="Drop a lost track after this, s (by the frames' "
+        "times, whatever the frame rate: the image tracker's buffer and the ground filter).")
     high_threshold: float | None = Field(
         None, ge=0, le=1, description="ByteTrack first-stage detection score (None: the "
         "detector's recommendation, else 0.5).",

@@ -155,7 +155,7 @@ tracking:
   # Its process noise: white-noise jerk (ca, m²/s⁵) or acceleration (cv, m²/s³), for imm
   # a factor on its two models' (0.1 and 3.0); null = the filter's default (ca 1.0, cv 2.0).
   process_noise: null
-  # Drop a track not seen for this long, s.
+  # Drop a track not seen for this long, s (by the frames' times, whatever the frame rate).
   max_age_s: 1.0
   # ByteTrack first-stage detection score; null = the detector's recommendation
   # (centernet 0.3), else 0.5.
