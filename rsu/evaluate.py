@@ -134,17 +134,12 @@ class Scorer:
     matches: int = 0
     truth_seen: int = 0
     track_votes: dict[int, Counter] = field(default_factory=lambda: defaultdict(Counter))
-    warned: dict[tuple[str, tuple[int, int]], list[float]] = field(
-        default_factory=lambda: defaultdict(list)
-    )
-    #: (kind, (truth id | None, truth id | None)) per warning, with the frame time; the ids
-    #: are the frame's matches (None: that track unmatched in that frame).
-    warned_frame: list[tuple[str, tuple[int, int], tuple[int | None, int | None], float]] = (
-        field(default_factory=list)
-    )
-    #: per warning of ``warned_frame``: the farther of its two objects' reported ranges
-    #: from the camera, m (None: one had no position)
-    warned_range: list[float | None] = field(default_factory=list)
+    #: per pair warning (:meth:`record_warning`): kind, (track, track), (truth id | None,
+    #: truth id | None) — the frame's matches (None: that track unmatched in that frame) —,
+    #: the frame time, and the farther of the two objects' reported ranges from the camera,
+    #: m (None: one had no position)
+    warned_frame: list[tuple[str, tuple[int, int], tuple[int | None, int | None], float,
+                             float | None]] = field(default_factory=list)
     #: conflict keys (kind, sorted ids) seen observable so far (see the module docstring)
     observable: set[tuple[str, tuple[int, int]]] = field(default_factory=set)
     #: conflict key → [first, last] scenario times of the frames in which it was observable
@@ -236,13 +231,18 @@ class Scorer:
                         "ttc", "pedestrian") else None
                     if kind:
                         a, b = sorted(int(i) for i in w.objects)
-                        self.warned[(kind, (a, b))].append(t_rel)
-                        self.warned_frame.append(
-                            (kind, (a, b), (frame_ids.get(a), frame_ids.get(b)), t_rel)
-                        )
                         ra, rb = reported.get(a), reported.get(b)
-                        self.warned_range.append(
+                        self.record_warning(
+                            kind, (a, b), (frame_ids.get(a), frame_ids.get(b)), t_rel,
                             max(ra, rb) if ra is not None and rb is not None else None)
+
+    def record_warning(self, kind: str, tracks: tuple[int, int],
+                       frame_truth: tuple[int | None, int | None], t: float,
+                       range_m: float | None = None) -> None:
+        """Count one pair warning (``kind`` "ttc" or "pet") on ``tracks`` (sorted), raised
+        at scenario time ``t``; ``frame_truth``: the truth ids the two tracks matched in
+        that frame (None: unmatched)."""
+        self.warned_frame.append((kind, tracks, frame_truth, t, range_m))
 
     def _truth_id(self, track_id: int) -> int | None:
         votes = self.track_votes.get(track_id)
@@ -278,7 +278,7 @@ class Scorer:
             return "one_track"
         lo, hi = t - self.window_s, t + self.window_s
         held = [self._tracks_of(u, lo, hi) for u in pair]
-        for _kind, (a, b), _truth, tw in self.warned_frame:
+        for _kind, (a, b), _truth, tw, _range in self.warned_frame:
             if lo <= tw <= hi and ((a in held[0] and b in held[1])
                                    or (a in held[1] and b in held[0])):
                 return "other_identities"
@@ -326,10 +326,7 @@ class Scorer:
         warned_truth: dict[tuple[int, int], list[float]] = defaultdict(list)
         false_pairs: set[tuple[int, int]] = set()
         warning_rows = []
-        # (warnings appended to warned_frame by hand, as the truth-state test does, have
-        # no range)
-        ranges = self.warned_range + [None] * (len(self.warned_frame) - len(self.warned_range))
-        for (kind, tracks, frame_truth, t), rng in zip(self.warned_frame, ranges, strict=True):
+        for kind, tracks, frame_truth, t, rng in self.warned_frame:
             a, b = (f if f is not None else self._truth_id(p)
                     for f, p in zip(frame_truth, tracks, strict=True))
             row: dict[str, Any] = {"t_s": t, "kind": kind, "track_a": tracks[0],

@@ -63,7 +63,7 @@ def test_engine_finds_the_true_conflicts_from_true_states() -> None:
             if len(wng.objects) == 2 and wng.kind in ("ttc", "pedestrian", "pet"):
                 a, b = sorted(int(i) for i in wng.objects)
                 kind = "pet" if wng.kind == "pet" else "ttc"
-                scorer.warned_frame.append((kind, (a, b), (a, b), float(t)))
+                scorer.record_warning(kind, (a, b), (a, b), float(t))
                 warned_pairs += 1
     r = scorer.conflict_scores()
     # measured: 11 of 12 observable conflicts found (0.92), 14 pairs warned, all true
