@@ -128,6 +128,7 @@ class Track:
         class_id: project class of the last matched detection.
         score: confidence of the last matched detection.
         hits: matched frames; start_frame / last_frame: frame indices.
+        last_t: the time of the last matched frame, s (None: frames without times).
     """
 
     track_id: int
@@ -139,6 +140,7 @@ class Track:
     hits: int
     start_frame: int
     last_frame: int
+    last_t: float | None = None
 
     @property
     def xyxy(self) -> NDArray[np.float64]:
@@ -227,9 +229,8 @@ class ByteTracker:
         self.low_match_iou = float(low_match_iou)
         self.max_lost_frames = int(max_lost_frames)
         self.max_lost_s = None if max_lost_s is None else float(max_lost_s)
-        #: time of each frame given to :meth:`update` so far, by frame index (those with
-        #: a time; the lost-track test looks up a track's last frame here)
-        self._frame_t: dict[int, float] = {}
+        #: the time of the frame being associated, s (None: no time or no ``max_lost_s``)
+        self._now: float | None = None
         self.fuse_score = bool(fuse_score)
         self.new_track_max_iou = new_track_max_iou
         self.lost_max_area_ratio = lost_max_area_ratio
@@ -291,6 +292,7 @@ class ByteTracker:
             t.score, t.class_id = float(conf[d]), int(classes[d])
             t.hits += 1
             t.last_frame = self.frame_id
+            t.last_t = self._now
 
     def update(self, detections: Detections, time_s: float | None = None) -> Detections:
         """Associate one frame's ``detections``; the rows claimed by confirmed tracks.
@@ -301,10 +303,11 @@ class ByteTracker:
             ``tracker_id`` set.
         """
         self.frame_id += 1
+        self._now = None
         if time_s is not None and self.max_lost_s is not None:
             if not math.isfinite(time_s):
                 raise InputError(f"ByteTracker.update: frame time must be finite, got {time_s}")
-            self._frame_t[self.frame_id] = float(time_s)
+            self._now = float(time_s)
         boxes = detections.xyxy.astype(np.float64)
         conf = detections.confidence.astype(np.float64)
         classes = detections.class_id
@@ -380,6 +383,7 @@ class ByteTracker:
                 1,
                 self.frame_id,
                 self.frame_id,
+                self._now,
             )
             if self.frame_id == 1:
                 # nothing to confirm against on the first frame (as ByteTrack does)
@@ -388,23 +392,18 @@ class ByteTracker:
                 assigned[d] = t.track_id
             self._tracks.append(t)
 
-        now = self._frame_t.get(self.frame_id)
         for tr in self._tracks:
             if tr.state is not TrackState.LOST:
                 continue
-            seen = self._frame_t.get(tr.last_frame)
-            if now is not None and seen is not None:
-                assert self.max_lost_s is not None  # times are kept only with it
+            if self._now is not None and tr.last_t is not None:
+                assert self.max_lost_s is not None  # frame times are kept only with it
                 # (a millisecond's slack: a buffer of 1 s at 30 fps ends where 30 frames do)
-                gone = now - seen > self.max_lost_s + 1e-3
+                gone = self._now - tr.last_t > self.max_lost_s + 1e-3
             else:
                 gone = self.frame_id - tr.last_frame > self.max_lost_frames
             if gone:
                 tr.state = TrackState.REMOVED
         self._tracks = [tr for tr in self._tracks if tr.state is not TrackState.REMOVED]
-        live = {tr.last_frame for tr in self._tracks}
-        for k in [k for k in self._frame_t if k != self.frame_id and k not in live]:
-            del self._frame_t[k]
 
         claimed = assigned > 0
         return detections[claimed].with_tracker_id(assigned[claimed])
