@@ -604,6 +604,32 @@ class StepDetector:
         return Detections(np.array([[300.0, y, 360.0, y + 30.0]]), [0.9], [class_id("car")])
 
 
+
+class GapDetector:
+    """A car standing at one place, out of sight (no box) for frames 11-30: 0.8 s at the
+    test's 25 fps, within the image tracker's own buffer of 30 frames."""
+
+    name = "gap"
+
+    def __init__(self) -> None:
+        self.k = 0
+
+    def detect(self, image):
+        self.k += 1
+        if 10 < self.k <= 30:
+            return Detections(np.zeros((0, 4)), [], [])
+        return Detections(np.array([[300.0, 200.0, 360.0, 230.0]]), [0.9], [class_id("car")])
+
+
+@pytest.mark.parametrize(("max_age_s", "n_ids"), [(1.0, 1), (0.5, 2)])
+def test_a_lost_track_is_kept_for_max_age_seconds(max_age_s, n_ids) -> None:
+    """``tracking.max_age_s`` is the image tracker's buffer, in seconds: a car unseen for
+    0.8 s keeps its id with 1 s, and comes back as a new road user with 0.5 s."""
+    assert validate_config({}, "test").tracking.max_age_s == 1.0  # the default
+    ids = {i for row in _track_ids_per_frame({"max_age_s": max_age_s}, GapDetector(), 45)
+           for i in row}
+    assert len(ids) == n_ids
+
 @pytest.mark.parametrize("reset_s", [None, 0.5])
 def test_a_ground_filter_sure_of_the_wrong_place_starts_again(reset_s) -> None:
     assert validate_config({}, "test").tracking.filter_reset_s == 0.5  # the default
