@@ -86,6 +86,11 @@ FALLBACK_POS_STD = 1.5
 #: (fixed true camera, CenterNet, 60 s of the intersection) put seed 0 at 1.15 m against
 #: 0.94.
 BOX_DEPTH_FACTOR = math.pi / 8
+#: A top fix (:func:`box_top_fix`) is plausible where the body placed there reaches this
+#: share of the way from the box's top to the bottom border, and is this many times as
+#: wide in the picture as the box (the cut may hide the widest, nearest part).
+TOP_FIX_REACH = 0.9
+TOP_FIX_WIDTH = (0.6, 1.25)
 
 
 @dataclass(frozen=True)
@@ -456,23 +461,108 @@ def _box_fix(
     """(N, 2) footprint centres from boxes (N, 4) px alone (the keypoint fallback).
 
     The box's bottom-centre ray meets the ground at the footprint's nearest edge, so the
-    centre is pushed back along the viewing direction. Without a heading (NaN) by a
-    quarter of length + width; with one, by the footprint's extent
-    along the viewing direction, L |cos φ| + W |sin φ| for the angle φ between the heading
-    and the view, times ``BOX_DEPTH_FACTOR`` (π/8: the same mean over headings). A bus
-    standing broadside was pushed 3.8 m for its half-width of 1.3 m. Matching a cuboid of
-    the track's heading to the box was tried and dropped: at long range it made the fixes
-    jitter (highway speed error up by a third).
+    centre is pushed back along the viewing direction by :func:`_view_depth`. A bus
+    standing broadside was pushed 3.8 m for its half-width of 1.3 m before the heading
+    was used. Matching a cuboid of the track's heading to the box was tried and dropped:
+    at long range it made the fixes jitter (highway speed error up by a third).
     """
     ground = box_ground_points(camera, boxes)
+    view = _unit_view(camera, ground)
+    return ground + view * _view_depth(view, length, width, heading)[:, None]
+
+
+def box_top_fix(
+    camera: Camera, boxes: FloatArray, length: FloatArray, width: FloatArray,
+    height: FloatArray, heading: FloatArray, image_height: float,
+) -> tuple[FloatArray, NDArray[np.bool_]]:
+    """Footprint centres (N, 2) from the top edge of boxes (N, 4) px whose bottom is out of
+    the picture (cut by the image's bottom border, ``image_height`` px: a vehicle just
+    below the camera), and (N,) whether the fix is plausible.
+
+    The mirror of the box fallback: the top-centre's ray meets the plane at the vehicle's
+    height (N,) m at the far top edge of its body, so the centre lies nearer the camera
+    along the viewing direction by the same :func:`_view_depth`. On the simulated
+    intersection with the true camera, CenterNet's boxes of cars stopped at the bottom
+    edge (seed 1, 599 crops): the truth lay a median 1.87 m (10th-90th percentile
+    1.39-2.29 m) nearer than the ray's point, against the 1.92 m that the depth gives a
+    car seen along its axis.
+
+    The height comes from the class, and a bus taken for a car meets the ray 1.5 m too
+    low, metres too far. So a fix counts as plausible only where the body there, seen at
+    its heading (without one: end-on, broadside or 30° or 60° between), would reach the
+    bottom border as the box does (``TOP_FIX_REACH``) and be about as wide as the box
+    (``TOP_FIX_WIDTH``).
+    """
+    bx = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+    n = len(bx)
+    dims = [np.asarray(v, dtype=np.float64).reshape(-1) for v in (length, width, height)]
+    for name, v in zip(("length", "width", "height"), dims, strict=True):
+        if v.shape != (n,):
+            raise InputError(f"box_top_fix: {name} expected shape ({n},), got {v.shape}")
+    length, width, height = dims
+    head = np.asarray(heading, dtype=np.float64).reshape(-1)
+    top = np.column_stack([(bx[:, 0] + bx[:, 2]) / 2, bx[:, 1]])
+    d = camera.rays(top)
+    c = camera.center
+    with np.errstate(invalid="ignore", divide="ignore"):
+        t = (height - c[2]) / np.where(np.abs(d[:, 2]) > 1e-12, d[:, 2], np.nan)
+    t = np.where(t > 0, t, np.nan)  # a ray that does not come down to that height
+    roof = c[:2] + t[:, None] * d[:, :2]
+    view = _unit_view(camera, roof)
+    centre = roof - view * _view_depth(view, length, width, head)[:, None]
+    end_on = np.arctan2(view[:, 1], view[:, 0])
+    box_w = bx[:, 2] - bx[:, 0]
+    reach = bx[:, 1] + TOP_FIX_REACH * (float(image_height) - bx[:, 1])
+    w_lo, w_hi = TOP_FIX_WIDTH
+    ok = np.zeros(n, bool)
+    for turn in np.radians([0.0, 30.0, 60.0, 90.0]):
+        psi = np.where(np.isfinite(head), head, end_on + turn)
+        u_lo, u_hi, v_hi = _projected_extent(camera, centre, length, width, height, psi)
+        w = u_hi - u_lo
+        ok |= (v_hi >= reach) & (box_w >= w_lo * w) & (box_w <= w_hi * w)
+    ok &= np.isfinite(centre).all(axis=1)
+    return centre, ok
+
+
+def _projected_extent(
+    camera: Camera, centre: FloatArray, length: FloatArray, width: FloatArray,
+    height: FloatArray, heading: FloatArray,
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Leftmost and rightmost column and lowest row (each (N,), px) of the image of N
+    cuboids (footprint centre (N, 2), heading (N,)); NaN where the centre is."""
+    n = len(centre)
+    if n == 0:
+        return np.zeros(0), np.zeros(0), np.zeros(0)
+    a, b, z = np.meshgrid([-0.5, 0.5], [-0.5, 0.5], [0.0, 1.0], indexing="ij")
+    a, b, z = a.ravel(), b.ravel(), z.ravel()
+    fwd = np.column_stack([np.cos(heading), np.sin(heading)])
+    right = np.column_stack([np.sin(heading), -np.cos(heading)])
+    xy = (centre[:, None, :] + (a[None, :, None] * length[:, None, None]) * fwd[:, None, :]
+          + (b[None, :, None] * width[:, None, None]) * right[:, None, :])
+    world = np.concatenate([xy, (z[None, :] * height[:, None])[..., None]], axis=-1)
+    uv = camera.project(np.nan_to_num(world.reshape(-1, 3))).reshape(n, 8, 2)
+    uv = np.where(np.isfinite(centre).all(axis=1)[:, None, None], uv, np.nan)
+    return uv[..., 0].min(axis=1), uv[..., 0].max(axis=1), uv[..., 1].max(axis=1)
+
+
+def _unit_view(camera: Camera, ground: FloatArray) -> FloatArray:
+    """(N, 2) unit horizontal directions from the camera to ground points (N, 2)."""
     view = ground - camera.center[:2]
-    view /= np.maximum(np.linalg.norm(view, axis=1, keepdims=True), 1e-9)
+    return view / np.maximum(np.linalg.norm(view, axis=1, keepdims=True), 1e-9)
+
+
+def _view_depth(
+    view: FloatArray, length: FloatArray, width: FloatArray, heading: FloatArray
+) -> FloatArray:
+    """(N,) how far a box's edge ray lands from the footprint centre along the view: the
+    footprint's extent along the viewing direction, L |cos φ| + W |sin φ| for the angle φ
+    between the heading and the view, times ``BOX_DEPTH_FACTOR`` (π/8); without a heading
+    (NaN) a quarter of length + width (the same mean over headings)."""
     h = np.asarray(heading, dtype=np.float64)
     along = np.abs(np.cos(h) * view[:, 0] + np.sin(h) * view[:, 1])
     across = np.sqrt(np.maximum(1.0 - along**2, 0.0))
-    depth = np.where(np.isfinite(h), BOX_DEPTH_FACTOR * (length * along + width * across),
-                     (length + width) / 4)
-    return ground + view * depth[:, None]
+    return np.where(np.isfinite(h), BOX_DEPTH_FACTOR * (length * along + width * across),
+                    (length + width) / 4)
 
 
 def localize(

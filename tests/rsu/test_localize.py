@@ -369,3 +369,66 @@ def test_dropping_keypoints_a_nearer_car_took_recovers_the_hidden_car(camera) ->
     assert err_fixed < 0.3, err_fixed
     assert err_trusted > 1.5, err_trusted
     np.testing.assert_allclose(fixed.xy[1], poses[1][:2], atol=0.3)
+
+
+def test_box_top_fix_places_a_vehicle_cut_by_the_bottom_border(camera) -> None:
+    # cars just below the camera, their boxes (the projected bodies) cut by the bottom
+    # border of a 1280x720 picture: the top edge still places them
+    from calibration.templates import TEMPLATES
+    from rsu.localize import BOX_DEPTH_FACTOR, box_top_fix
+
+    car = TEMPLATES["car"]
+    poses = [(1.75, 12.0, np.pi / 2), (-1.75, 11.0, -np.pi / 2), (4.0, 12.5, np.pi / 2)]
+    boxes = []
+    for x, y, psi in poses:
+        fwd, right = np.array([np.cos(psi), np.sin(psi)]), np.array([np.sin(psi), -np.cos(psi)])
+        corners = [np.r_[np.array([x, y]) + a * car.length_m / 2 * fwd
+                         + b * car.width_m / 2 * right, z]
+                   for a in (-1, 1) for b in (-1, 1) for z in (0.0, car.height_m)]
+        uv = camera.project(np.array(corners))
+        boxes.append([uv[:, 0].min(), uv[:, 1].min(), uv[:, 0].max(), min(uv[:, 1].max(), 719)])
+    boxes = np.array(boxes)
+    assert np.all(boxes[:, 3] == 719)  # all three cut
+    n = len(poses)
+    dims = [np.full(n, v) for v in (car.length_m, car.width_m, car.height_m)]
+    heading = np.array([p[2] for p in poses])
+    truth = np.array(poses)[:, :2]
+    fix, ok = box_top_fix(camera, boxes, *dims, heading, 720)
+    assert np.all(ok)
+    err = np.linalg.norm(fix - truth, axis=1)
+    # the far top edge lies L/2 beyond the centre, the depth factor takes π/8 L off it:
+    # (1/2 − π/8) L = 0.53 m farther for a car seen along its axis
+    assert np.all(err < 0.7), err
+    assert np.all(err > 0.3), err
+    gap = (0.5 - BOX_DEPTH_FACTOR) * car.length_m
+    np.testing.assert_allclose(np.linalg.norm(fix[:2] - truth[:2], axis=1), gap, atol=0.1)
+    # without a heading, a quarter of length + width (1.68 m, where the along-axis view's
+    # far edge is 2.44 m beyond the centre): 0.87-1.01 m
+    blind, ok = box_top_fix(camera, boxes, *dims, np.full(n, np.nan), 720)
+    assert np.all(ok)
+    assert np.all(np.linalg.norm(blind - truth, axis=1) < 1.1)
+    # a bus taken for a car: its top meets the ray at a car's height metres too far,
+    # where a car would look far narrower than the box — implausible, with a heading or
+    # without one
+    bus = TEMPLATES["bus"]
+    bus_boxes = []
+    for x, y, psi in poses:
+        fwd, right = np.array([np.cos(psi), np.sin(psi)]), np.array([np.sin(psi), -np.cos(psi)])
+        corners = [np.r_[np.array([x, y]) + a * bus.length_m / 2 * fwd
+                         + b * bus.width_m / 2 * right, z]
+                   for a in (-1, 1) for b in (-1, 1) for z in (0.0, bus.height_m)]
+        uv = camera.project(np.array(corners))
+        bus_boxes.append([uv[:, 0].min(), uv[:, 1].min(), uv[:, 0].max(),
+                          min(uv[:, 1].max(), 719)])
+    wrong, ok = box_top_fix(camera, np.array(bus_boxes), *dims, heading, 720)
+    assert np.all(np.linalg.norm(wrong - truth, axis=1) > 3.0) and not np.any(ok)
+    assert not np.any(box_top_fix(camera, np.array(bus_boxes), *dims, np.full(n, np.nan), 720)[1])
+    right, ok = box_top_fix(camera, np.array(bus_boxes), np.full(n, bus.length_m),
+                            np.full(n, bus.width_m), np.full(n, bus.height_m), heading, 720)
+    # with its own size it is plausible and nearer, though a 12 m body this close is
+    # placed only to 2-3 m (its box's top-centre is not above its axis)
+    assert np.all(ok)
+    near = np.linalg.norm(right - truth, axis=1)
+    assert np.all(near < 0.6 * np.linalg.norm(wrong - truth, axis=1)) and np.all(near < 3.5)
+    with pytest.raises(InputError, match="height"):
+        box_top_fix(camera, boxes, *dims[:2], np.ones(2), heading, 720)
