@@ -38,6 +38,7 @@ from rsu.localize import (
     MIN_SCORE,
     box_agreement,
     box_ground_points,
+    box_top_fix,
     implied_box,
     in_front_of,
     localize_with_class_fits,
@@ -58,6 +59,10 @@ from rsu.track import ByteTracker, GroundKalman, GroundState, create_motion_filt
 from rsu.track.still import PatchStillness
 
 log = logging.getLogger(__name__)
+
+#: A top fix stands only if the other class templates that fit the box place the vehicle
+#: within this distance of its own class's fix, m.
+_TOP_FIX_AGREE_M = 2.5
 
 #: Classes that get keypoints and a template fit (the detectors' generic "vehicle" too).
 KEYPOINT_CLASSES = frozenset(VEHICLE_CLASSES) | {"vehicle"}
@@ -829,9 +834,16 @@ class EdgePipeline:
                 if loc.cov is not None:
                     pos_cov.update(zip(veh.tolist(), loc.cov, strict=True))
                 # A box cut by the image border says nothing about where the vehicle
-                # touches the ground: without a keypoint fit, leave it unlocalised.
-                cut = _touches_border(boxes[veh], self.image_size) & ~loc.from_keypoints
+                # touches the ground: without a keypoint fit, leave it unlocalised —
+                # unless the bottom border alone cuts it, when its top edge places it.
+                sides = _cut_sides(boxes[veh], self.image_size)
+                cut = np.any(sides, axis=1) & ~loc.from_keypoints
                 ground[veh[cut]] = np.nan
+                below = np.flatnonzero(cut & sides[:, 3] & ~np.any(sides[:, :3], axis=1))
+                if len(below):
+                    ground[veh[below]] = self._top_fixes(
+                        camera, boxes[veh[below]], [classes[i] for i in veh[below]],
+                        prior[veh[below]])
                 for k, i in enumerate(veh):
                     info = self.tracks[int(tids[i])]
                     t = self.templates.get(classes[i]) or self.templates["car"]
@@ -1031,6 +1043,27 @@ class EdgePipeline:
         cov = 2.0 * sigma_px**2 * (jac @ jac.T) / dt**2
         cov += ((_PATCH_VELOCITY_REL * float(np.hypot(*v))) ** 2 + 0.05**2) * np.eye(2)
         info.state = info.motion.observe_velocity(v, cov, lag_s=dt / 2)
+
+    def _top_fixes(self, camera: Camera, boxes: np.ndarray, classes: list[str],
+                   heading: np.ndarray) -> np.ndarray:
+        """(K, 2) ground positions of K vehicles whose boxes the bottom border alone cuts
+        and whose keypoints gave no fit, from their boxes' top edges
+        (:func:`box_top_fix`); NaN where that is not plausible. The fix rests on the
+        class's height, and a vehicle cut in half is easily misnamed (a bus's rear looks
+        like a car's): it is placed only if every class template that fits its box puts
+        it within ``_TOP_FIX_AGREE_M`` of its own class's fix."""
+        names = [c for c in VEHICLE_CLASSES if c in self.templates] or ["car"]
+        own = [c if c in self.templates else "car" for c in classes]
+        k, m = len(boxes), len(names)
+        rows = np.r_[np.arange(k), np.repeat(np.arange(k), m)]
+        dims = np.array([(self.templates[c].length_m, self.templates[c].width_m,
+                          self.templates[c].height_m) for c in own + names * k]).reshape(-1, 3)
+        xy, ok = box_top_fix(camera, boxes[rows], dims[:, 0], dims[:, 1], dims[:, 2],
+                             heading[rows], self.image_size[1])
+        alt_xy = xy[k:].reshape(k, m, 2)
+        spread = np.linalg.norm(alt_xy - xy[:k, None, :], axis=2)
+        agree = ~np.any(ok[k:].reshape(k, m) & ~(spread <= _TOP_FIX_AGREE_M), axis=1)
+        return np.where((ok[:k] & agree)[:, None], xy[:k], np.nan)
 
     def _over_budget(self, big: np.ndarray, tids: np.ndarray, side: np.ndarray, budget: int,
                      t: float) -> np.ndarray:

@@ -1235,3 +1235,46 @@ def test_the_pipeline_loads_the_keypoint_model_the_detector_asks_for() -> None:
         assert Path(pipe.keypoints.path).name == "keypoints_sim.onnx"
     finally:
         pipe.close()
+
+
+class BelowCameraDetector:
+    """A car standing just below the camera of :func:`_boxes_only_run`, its box (the
+    projected body, 18.5 m out, driving away) cut by the bottom border."""
+
+    name = "below"
+
+    def __init__(self, box: np.ndarray) -> None:
+        self.box = box
+
+    def detect(self, image):
+        return Detections(self.box[None].copy(), [0.9], [class_id("car")])
+
+
+@pytest.mark.parametrize("body", ["car", "bus"])
+def test_a_car_cut_by_the_bottom_border_is_placed_by_its_top_edge(body) -> None:
+    """Without keypoints its box says nothing about where it touches the ground; the top
+    edge does (it used to get no position at all). A bus's box called "car" is left
+    unlocalised: a car's height would put it 14 m too far, where no car is as wide as the
+    box. (The car is placed because every class template that fits its box puts it within
+    2.5 m of the car's fix.)"""
+    from calibration.camera import Camera
+    from calibration.templates import TEMPLATES
+
+    cam = Camera.from_pose(800.0, 8.0, math.radians(8), cx=320, cy=240, image_size=(640, 480))
+    shape = TEMPLATES[body]
+    x, y = 0.5, 18.5 if body == "car" else 22.0
+    corners = np.array([[x + b * shape.width_m / 2, y + a * shape.length_m / 2, z]
+                        for a in (-1, 1) for b in (-1, 1) for z in (0.0, shape.height_m)])
+    uv = cam.project(corners)
+    assert uv[:, 1].max() > 490  # the near bumper is below the picture
+    box = np.array([uv[:, 0].min(), uv[:, 1].min(), uv[:, 0].max(), 479.0])
+    objs, _, _ = _boxes_only_run({}, BelowCameraDetector(box), 20)
+    last = objs[-1]
+    assert len(last) == 1 and last[0].cls == "car"
+    if body == "bus":
+        assert last[0].x_m is None
+        return
+    assert last[0].x_m is not None
+    # no heading (it never moved): the depth is a quarter of length + width, 0.76 m short
+    # of the far edge's L/2 for a car seen along its axis
+    assert math.hypot(last[0].x_m - x, last[0].y_m - y) < 1.0
