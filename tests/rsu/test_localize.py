@@ -371,6 +371,22 @@ def test_dropping_keypoints_a_nearer_car_took_recovers_the_hidden_car(camera) ->
     np.testing.assert_allclose(fixed.xy[1], poses[1][:2], atol=0.3)
 
 
+def body_boxes(camera, shape, poses, bottom=719.0):
+    """Boxes (N, 4) of the projected bodies (L x W x H cuboids) of ``shape`` at poses
+    (x, y, ψ) of the footprint centre, cut at row ``bottom``."""
+    boxes = []
+    for x, y, psi in poses:
+        fwd = np.array([np.cos(psi), np.sin(psi)])
+        right = np.array([np.sin(psi), -np.cos(psi)])
+        corners = [np.r_[np.array([x, y]) + a * shape.length_m / 2 * fwd
+                         + b * shape.width_m / 2 * right, z]
+                   for a in (-1, 1) for b in (-1, 1) for z in (0.0, shape.height_m)]
+        uv = camera.project(np.array(corners))
+        boxes.append([uv[:, 0].min(), uv[:, 1].min(), uv[:, 0].max(),
+                      min(uv[:, 1].max(), bottom)])
+    return np.array(boxes)
+
+
 def test_box_top_fix_places_a_vehicle_cut_by_the_bottom_border(camera) -> None:
     # cars just below the camera, their boxes (the projected bodies) cut by the bottom
     # border of a 1280x720 picture: the top edge still places them
@@ -379,15 +395,7 @@ def test_box_top_fix_places_a_vehicle_cut_by_the_bottom_border(camera) -> None:
 
     car = TEMPLATES["car"]
     poses = [(1.75, 12.0, np.pi / 2), (-1.75, 11.0, -np.pi / 2), (4.0, 12.5, np.pi / 2)]
-    boxes = []
-    for x, y, psi in poses:
-        fwd, right = np.array([np.cos(psi), np.sin(psi)]), np.array([np.sin(psi), -np.cos(psi)])
-        corners = [np.r_[np.array([x, y]) + a * car.length_m / 2 * fwd
-                         + b * car.width_m / 2 * right, z]
-                   for a in (-1, 1) for b in (-1, 1) for z in (0.0, car.height_m)]
-        uv = camera.project(np.array(corners))
-        boxes.append([uv[:, 0].min(), uv[:, 1].min(), uv[:, 0].max(), min(uv[:, 1].max(), 719)])
-    boxes = np.array(boxes)
+    boxes = body_boxes(camera, car, poses)
     assert np.all(boxes[:, 3] == 719)  # all three cut
     n = len(poses)
     dims = [np.full(n, v) for v in (car.length_m, car.width_m, car.height_m)]
@@ -411,19 +419,11 @@ def test_box_top_fix_places_a_vehicle_cut_by_the_bottom_border(camera) -> None:
     # where a car would look far narrower than the box — implausible, with a heading or
     # without one
     bus = TEMPLATES["bus"]
-    bus_boxes = []
-    for x, y, psi in poses:
-        fwd, right = np.array([np.cos(psi), np.sin(psi)]), np.array([np.sin(psi), -np.cos(psi)])
-        corners = [np.r_[np.array([x, y]) + a * bus.length_m / 2 * fwd
-                         + b * bus.width_m / 2 * right, z]
-                   for a in (-1, 1) for b in (-1, 1) for z in (0.0, bus.height_m)]
-        uv = camera.project(np.array(corners))
-        bus_boxes.append([uv[:, 0].min(), uv[:, 1].min(), uv[:, 0].max(),
-                          min(uv[:, 1].max(), 719)])
-    wrong, ok = box_top_fix(camera, np.array(bus_boxes), *dims, heading, 720)
+    bus_boxes = body_boxes(camera, bus, poses)
+    wrong, ok = box_top_fix(camera, bus_boxes, *dims, heading, 720)
     assert np.all(np.linalg.norm(wrong - truth, axis=1) > 3.0) and not np.any(ok)
-    assert not np.any(box_top_fix(camera, np.array(bus_boxes), *dims, np.full(n, np.nan), 720)[1])
-    right, ok = box_top_fix(camera, np.array(bus_boxes), np.full(n, bus.length_m),
+    assert not np.any(box_top_fix(camera, bus_boxes, *dims, np.full(n, np.nan), 720)[1])
+    right, ok = box_top_fix(camera, bus_boxes, np.full(n, bus.length_m),
                             np.full(n, bus.width_m), np.full(n, bus.height_m), heading, 720)
     # with its own size it is plausible and nearer, though a 12 m body this close is
     # placed only to 2-3 m (its box's top-centre is not above its axis)

@@ -25,6 +25,7 @@ from rsu.evaluate import Scorer, scene_xy
 from rsu.localize import box_ground_points
 from rsu.pipeline import EdgePipeline, TrackInfo
 from rsu.sources import Frame
+from tests.rsu.test_localize import body_boxes
 
 TS0 = 1_797_000_000.0
 
@@ -1263,11 +1264,9 @@ def test_a_car_cut_by_the_bottom_border_is_placed_by_its_top_edge(body) -> None:
     cam = Camera.from_pose(800.0, 8.0, math.radians(8), cx=320, cy=240, image_size=(640, 480))
     shape = TEMPLATES[body]
     x, y = 0.5, 18.5 if body == "car" else 22.0
-    corners = np.array([[x + b * shape.width_m / 2, y + a * shape.length_m / 2, z]
-                        for a in (-1, 1) for b in (-1, 1) for z in (0.0, shape.height_m)])
-    uv = cam.project(corners)
-    assert uv[:, 1].max() > 490  # the near bumper is below the picture
-    box = np.array([uv[:, 0].min(), uv[:, 1].min(), uv[:, 0].max(), 479.0])
+    whole = body_boxes(cam, shape, [(x, y, math.pi / 2)], bottom=np.inf)[0]
+    assert whole[3] > 490  # the near bumper is below the picture
+    box = np.r_[whole[:3], 479.0]
     objs, _, _ = _boxes_only_run({}, BelowCameraDetector(box), 20)
     last = objs[-1]
     assert len(last) == 1 and last[0].cls == "car"
