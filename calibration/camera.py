@@ -276,8 +276,9 @@ class Camera:
         d_w = d_cam @ self.R  # Rᵀ d for each row
         return d_w / np.linalg.norm(d_w, axis=1, keepdims=True)
 
-    def intersect_plane(self, uv: ArrayLike, z: float = 0.0) -> FloatArray:
-        """(N, 2) pixels → (N, 3) world points where the rays meet the plane Z = ``z``.
+    def intersect_plane(self, uv: ArrayLike, z: ArrayLike = 0.0) -> FloatArray:
+        """(N, 2) pixels → (N, 3) world points where the rays meet the plane Z = ``z`` (one
+        height, or (N,) heights, one per pixel).
 
         Rows are NaN where the ray is parallel to the plane or meets it behind the camera
         (pixels above the horizon for the ground plane).
@@ -286,7 +287,8 @@ class Camera:
         c = self.center
         dz = d[:, 2]
         ok = np.abs(dz) > 1e-12
-        s = np.where(ok, (z - c[2]) / np.where(ok, dz, 1.0), np.nan)
+        s = np.where(ok, (np.asarray(z, dtype=np.float64) - c[2]) / np.where(ok, dz, 1.0),
+                     np.nan)
         s = np.where(s > 0, s, np.nan)
         return c + s[:, None] * d
 

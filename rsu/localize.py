@@ -502,12 +502,8 @@ def box_top_fix(
     length, width, height = dims
     head = np.asarray(heading, dtype=np.float64).reshape(-1)
     top = np.column_stack([(bx[:, 0] + bx[:, 2]) / 2, bx[:, 1]])
-    d = camera.rays(top)
-    c = camera.center
-    with np.errstate(invalid="ignore", divide="ignore"):
-        t = (height - c[2]) / np.where(np.abs(d[:, 2]) > 1e-12, d[:, 2], np.nan)
-    t = np.where(t > 0, t, np.nan)  # a ray that does not come down to that height
-    roof = c[:2] + t[:, None] * d[:, :2]
+    # NaN where the ray does not come down to that height
+    roof = camera.intersect_plane(top, height)[:, :2]
     view = _unit_view(camera, roof)
     centre = roof - view * _view_depth(view, length, width, head)[:, None]
     end_on = np.arctan2(view[:, 1], view[:, 0])

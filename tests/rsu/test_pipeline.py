@@ -1251,13 +1251,14 @@ class BelowCameraDetector:
         return Detections(self.box[None].copy(), [0.9], [class_id("car")])
 
 
-@pytest.mark.parametrize("body", ["car", "bus"])
-def test_a_car_cut_by_the_bottom_border_is_placed_by_its_top_edge(body) -> None:
+@pytest.mark.parametrize(("body", "agree_m"), [("car", None), ("bus", None), ("car", 0.5)])
+def test_a_car_cut_by_the_bottom_border_is_placed_by_its_top_edge(body, agree_m,
+                                                                  monkeypatch) -> None:
     """Without keypoints its box says nothing about where it touches the ground; the top
     edge does (it used to get no position at all). A bus's box called "car" is left
     unlocalised: a car's height would put it 14 m too far, where no car is as wide as the
-    box. (The car is placed because every class template that fits its box puts it within
-    2.5 m of the car's fix.)"""
+    box. The car is placed because every class template that fits its box puts it within
+    2.5 m of the car's fix (the van's 2.3 m nearer): asked for 0.5 m, it is not."""
     from calibration.camera import Camera
     from calibration.templates import TEMPLATES
 
@@ -1267,10 +1268,12 @@ def test_a_car_cut_by_the_bottom_border_is_placed_by_its_top_edge(body) -> None:
     whole = body_boxes(cam, shape, [(x, y, math.pi / 2)], bottom=np.inf)[0]
     assert whole[3] > 490  # the near bumper is below the picture
     box = np.r_[whole[:3], 479.0]
+    if agree_m is not None:
+        monkeypatch.setattr("rsu.pipeline._TOP_FIX_AGREE_M", agree_m)
     objs, _, _ = _boxes_only_run({}, BelowCameraDetector(box), 20)
     last = objs[-1]
     assert len(last) == 1 and last[0].cls == "car"
-    if body == "bus":
+    if body == "bus" or agree_m is not None:
         assert last[0].x_m is None
         return
     assert last[0].x_m is not None

@@ -89,7 +89,6 @@ def test_short_track_buffer_loses_occluded_objects(buffer, switches):
     assert metrics.id_switches == switches
 
 
-
 @pytest.mark.parametrize(("fps", "max_lost_s", "switches"),
                          [(60, 0.5, 0), (60, 0.25, 1), (30, 0.5, 1), (30, 1.0, 0)])
 def test_a_lost_track_lives_for_seconds_whatever_the_frame_rate(fps, max_lost_s, switches):
@@ -107,6 +106,7 @@ def test_a_lost_track_lives_for_seconds_whatever_the_frame_rate(fps, max_lost_s,
     assert untimed.id_switches == 1
     with pytest.raises(ConfigError, match="max_lost_s"):
         ByteTracker(max_lost_s=-1.0)
+
 
 def test_second_stage_keeps_low_confidence_detections():
     """Without ByteTrack's low-confidence stage (low_threshold = high_threshold) D's 11
