@@ -308,6 +308,16 @@ class TrackingConfig(BaseModel):
     still_window_s: float = Field(
         1.0, gt=0, le=10, description="Window of the standing-still test, s.",
     )
+    still_max_m: float | None = Field(
+        2.0, gt=0, le=100, description="The standing-still tests (still_px, still_patch) "
+        "only judge a track where their pixel tolerance spans at most this much ground at "
+        "the box's foot, m: far away a pixel is metres along the road (1.8 m at 140 m from "
+        "a 12-m pole), and a vehicle closing at 8 m/s moves less than the tolerance. "
+        "Fixed true camera, CenterNet, 60 s of the demo, seeds 0-4: speed MAE 0.87 / "
+        "1.10 / 0.85 / 0.83 / 0.90 → 0.87 / 1.08 / 0.84 / 0.83 / 0.90 km/h, seed 2's "
+        "warned pairs 51 → 48 (three false ones 110 m out), conflicts found unchanged. "
+        "None: at every range.",
+    )
     still_inlier_fraction: float = Field(
         0.8, gt=0, le=1,
         description="Standing still: at least this share of the window's bottom-centres "

@@ -493,6 +493,18 @@ def _touches_border(boxes: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return np.any(_cut_sides(boxes, size), axis=1)
 
 
+def _ground_per_pixel(camera: Camera, boxes: np.ndarray) -> np.ndarray:
+    """(N,) metres of ground one image pixel spans at the bottom-centre of boxes (N, 4),
+    the larger of a step down and a step across (inf above the horizon)."""
+    u = (boxes[:, 0] + boxes[:, 2]) / 2
+    v = boxes[:, 3]
+    pts = np.concatenate([np.column_stack([u, v]), np.column_stack([u, v + 1.0]),
+                          np.column_stack([u + 1.0, v])])
+    g = camera.intersect_plane(pts, 0.0)[:, :2].reshape(3, -1, 2)
+    step = np.maximum(np.linalg.norm(g[1] - g[0], axis=1), np.linalg.norm(g[2] - g[0], axis=1))
+    return np.where(np.isfinite(step), step, np.inf)
+
+
 def _at_cut_edge(keypoints_px: np.ndarray, boxes: np.ndarray,
                  size: tuple[int, int]) -> np.ndarray:
     """(N, 12) True where a keypoint lies within the edge zone (``EDGE_KEYPOINT_FRACTION``)
@@ -882,6 +894,9 @@ class EdgePipeline:
         # vehicle moves, and the box's centre is not the picture's
         cut_rows = (_touches_border(raw_boxes, self.image_size)
                     if n and tcfg.patch_velocity_max_mps is not None else np.zeros(n, bool))
+        foot_mpp = (_ground_per_pixel(camera, boxes)
+                    if n and camera is not None and tcfg.still_max_m is not None
+                    else np.zeros(n))
         for i in range(n):
             info = self.tracks[int(tids[i])]
             # Standing still in the image: the ground fixes' jitter (metres at 50 m) must
@@ -889,6 +904,8 @@ class EdgePipeline:
             still = tcfg.still_px is not None and info.standing_still(
                 frame.ts, float(boxes[i, 0] + boxes[i, 2]) / 2, float(boxes[i, 3]),
                 tcfg.still_window_s, tcfg.still_px, tcfg.still_inlier_fraction)
+            if tcfg.still_max_m is not None and tcfg.still_px is not None:
+                still &= bool(tcfg.still_px * foot_mpp[i] <= tcfg.still_max_m)
             if gray is not None:
                 # ... or by the pixels under its box, whatever its box does (the
                 # snapshots also serve the picture's velocity below)
@@ -898,6 +915,8 @@ class EdgePipeline:
                 fast = (info.state is not None
                         and info.state.speed_mps > _PATCH_TEST_MAX_SPEED)
                 compare = tcfg.still_patch is not None and not (still or fast)
+                if compare and tcfg.still_max_m is not None:
+                    compare = bool(tcfg.still_patch * foot_mpp[i] <= tcfg.still_max_m)
                 still = info.patch.observe(frame.ts, gray, raw_boxes[i], to_ref,
                                            compare=compare) or still
             if np.all(np.isfinite(ground[i])):

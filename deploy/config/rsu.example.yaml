@@ -194,6 +194,10 @@ tracking:
   # many image pixels (a learned detector's box of a stopped vehicle can jump between
   # two shapes; its pixels do not). null = the box test alone.
   still_patch: 1.5
+  # Both standing-still tests judge a track only where their pixel tolerance spans at most
+  # this much ground at its box's foot, m: far out a pixel is metres of road, and a
+  # vehicle closing slowly in the picture would be held still. null = at every range.
+  still_max_m: 2.0
   # A track slower than this (m/s) also gets the velocity its picture shows: the image
   # displacement of the texture under its box over 0.4 s, measured by phase correlation
   # (the box's own jitter drops out), carried to the ground through the plane at 0.45 of

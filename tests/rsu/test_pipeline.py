@@ -705,7 +705,9 @@ def test_a_box_that_stands_still_makes_no_speed(still_px) -> None:
     cam = Camera.from_pose(800.0, 8.0, math.radians(8), cx=320, cy=240, image_size=(640, 480))
     cfg = validate_config({
         **fixed_camera(cam), "zenoh": {"enabled": False}, "keypoints": {"enabled": False},
-        "tracking": {"still_px": still_px, "still_patch": None}}, "test")
+        # 4 px at 70 m span 3 m of road, beyond the default still_max_m: at every range
+        "tracking": {"still_px": still_px, "still_patch": None, "still_max_m": None}},
+        "test")
     pipe = EdgePipeline(cfg, image_size=(640, 480), detector=JitterDetector(1.5))
     img = np.zeros((480, 640, 3), np.uint8)
     speeds: dict[int, list[float]] = {}
@@ -720,6 +722,55 @@ def test_a_box_that_stands_still_makes_no_speed(still_px) -> None:
     else:
         assert np.mean(parked) < 0.02
     assert np.mean(driving) > 3.0  # a moving box is never held (measured 4.9 m/s)
+
+
+class FarApproachDetector(JitterDetector):
+    """:class:`JitterDetector`'s parked car (~70 m, 0.77 m of ground a pixel; its box
+    jittering by 0.5 px) and a car
+    closing on the camera at 3 m/s from 125 m, where a pixel is 2.2 m: its box's foot
+    moves 1.4 px a second, inside the standing-still test's 2 px."""
+
+    def __init__(self, camera) -> None:
+        super().__init__(0.5)
+        self.camera = camera
+
+    def detect(self, image):
+        dets = super().detect(image)
+        d = 125.0 - 3.0 * (self.k - 1) / 25.0
+        u, v = self.camera.project(np.array([[0.0, d, 0.0]]))[0]
+        w = 800.0 * 1.8 / d
+        far = np.array([u - w / 2, v - 0.8 * w, u + w / 2, v])
+        return Detections(np.stack([np.asarray(dets.xyxy, float)[0], far]),
+                          np.full(2, 0.9), np.full(2, class_id("car")))
+
+
+@pytest.mark.parametrize("still_max_m", [None, 2.0])
+def test_a_far_car_closing_slowly_in_the_image_is_not_held_still(still_max_m) -> None:
+    """Without ``tracking.still_max_m`` the box test holds the far car still (its foot
+    moves under 2 px a second); with it the test stands aside where 2 px span more than
+    2 m, and the car's speed comes from its fixes, while the parked car 70 m out (1.5 m
+    for 2 px) is still held."""
+    from calibration.camera import Camera
+
+    cam = Camera.from_pose(800.0, 8.0, math.radians(8), cx=320, cy=240, image_size=(640, 480))
+    cfg = validate_config({
+        **fixed_camera(cam), "zenoh": {"enabled": False}, "keypoints": {"enabled": False},
+        "tracking": {"still_patch": None, "still_max_m": still_max_m}}, "test")
+    pipe = EdgePipeline(cfg, image_size=(640, 480), detector=FarApproachDetector(cam))
+    img = np.zeros((480, 640, 3), np.uint8)
+    speeds: dict[int, list[float]] = {}
+    for k in range(100):
+        res = pipe.process(Frame(img, TS0 + k / 25.0, k))
+        if k >= 50:
+            for o in res.objects.objects:
+                if o.speed_mps is not None:
+                    speeds.setdefault(int(o.id), []).append(o.speed_mps)
+    parked, far = (np.mean(speeds[i]) for i in sorted(speeds))
+    assert parked < 0.02  # held either way
+    if still_max_m is None:
+        assert far < 0.1  # held still while it closes at 3 m/s (measured 0.001 m/s)
+    else:
+        assert far == pytest.approx(3.0, abs=0.3)  # measured 3.00 m/s
 
 
 class JumpDetector(JitterDetector):
