@@ -26,7 +26,12 @@ then mapped to the truth id it matched most often. Figures:
   Unobservable conflicts are counted apart (``hidden_conflicts``: those of them that
   were in the frame but never in sight while they mattered). A target counts as found
   when a pair warning (ttc, pedestrian or pet: the engine reports a pair once, TTC taking
-  precedence) named the same pair within ``window_s`` of its time. Precision: warned pairs whose
+  precedence) named the same pair within ``window_s`` of its time. A found target's lead
+  time (``lead_s`` in the report) is how long before that time, the moment of the smallest
+  TTC or of the PET, the first such warning came; negative where it came after (still
+  counted as found, but later than a driver needs it). ``found_before_min`` counts the
+  found targets with a lead of zero or more; ``median_lead_s`` is the median lead of all
+  found targets. Precision: warned pairs whose
   true minimum TTC is below ``ttc_s + margin_s`` (or PET below ``pet_s + margin_s``) over
   all warned pairs (of any kind).
 
@@ -64,7 +69,7 @@ from rsu.pipeline import FrameResult
 from rsu.sim.truth import PEDESTRIAN_EXTENT_M, ttc_series
 
 _MIN_IOU = 0.3
-_TARGET_COLUMNS = ["kind", "user_a", "user_b", "value_s", "t_s", "found", "cause",
+_TARGET_COLUMNS = ["kind", "user_a", "user_b", "value_s", "t_s", "found", "lead_s", "cause",
                    "tracks_a", "tracks_b"]
 _WARNING_COLUMNS = ["t_s", "kind", "track_a", "track_b", "user_a", "user_b", "range_m",
                     "true_min_ttc_s", "true_min_pet_s", "verdict"]
@@ -351,11 +356,12 @@ class Scorer:
         target_rows = []
         for key in targets:
             v, t = truth_min[key]
-            found = any(abs(tw - t) <= self.window_s for tw in warned_truth.get(key[1], []))
+            near = [tw for tw in warned_truth.get(key[1], []) if abs(tw - t) <= self.window_s]
+            found = bool(near)
             lo, hi = t - self.window_s, t + self.window_s
             target_rows.append({
                 "kind": key[0], "user_a": key[1][0], "user_b": key[1][1], "value_s": v,
-                "t_s": t, "found": found,
+                "t_s": t, "found": found, "lead_s": t - min(near) if near else None,
                 "cause": "" if found else self._miss_cause(key, t),
                 "tracks_a": " ".join(map(str, sorted(self._tracks_of(key[1][0], lo, hi)))),
                 "tracks_b": " ".join(map(str, sorted(self._tracks_of(key[1][1], lo, hi)))),
@@ -380,6 +386,7 @@ class Scorer:
         causes = Counter({"untracked": 0, "one_track": 0, "not_warned": 0,
                           "other_identities": 0})
         causes.update(r["cause"] for r in targets if not r["found"])
+        leads = [r["lead_s"] for r in targets if r["found"]]
         n_warned = tab["n_warned"]
         return {
             "true_conflicts": len(targets),
@@ -387,6 +394,8 @@ class Scorer:
             "hidden_conflicts": tab["n_hidden"],
             "found": found,
             "recall": found / len(targets) if targets else None,
+            "found_before_min": sum(1 for x in leads if x >= 0),
+            "median_lead_s": float(np.median(leads)) if leads else None,
             "missed_by_cause": dict(causes),
             "warned_pairs": n_warned,
             "unmatched_warned_pairs": tab["n_false_pairs"],

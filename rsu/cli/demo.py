@@ -84,6 +84,9 @@ def run(args: argparse.Namespace) -> int:
                                    f"(recall {_fmt(c['recall'])}, precision "
                                    f"{_fmt(c['precision'])}; {c['hidden_conflicts']} "
                                    f"with a hidden road user not counted)"),
+        ("found conflicts warned in time", f"{c['found_before_min']} of {c['found']} by the "
+                                           f"closest moment (median lead "
+                                           f"{_fmt(c['median_lead_s'], ' s', 1)})"),
         ("missed conflicts by cause", ", ".join(
             f"{k.replace('_', ' ')} {v}" for k, v in c["missed_by_cause"].items())),
         ("objects sent / received", f"{s['objects_sent']} / {s['objects_received']}"),

@@ -82,6 +82,7 @@ def test_targets_are_the_observable_conflicts() -> None:
     assert c["recall"] == pytest.approx(0.5)  # the PET target was not warned about
     assert (c["warned_pairs"], c["unmatched_warned_pairs"]) == (2, 0)
     assert c["precision"] == pytest.approx(0.5)
+    assert (c["found_before_min"], c["median_lead_s"]) == (1, pytest.approx(1.0))
 
 
 def test_a_conflict_with_a_hidden_vehicle_is_not_a_target() -> None:
@@ -124,6 +125,20 @@ def test_found_only_within_window() -> None:
     c = s.conflict_scores()
     # warned 4 s after: not found, but the pair is a true conflict, so precision is 1
     assert (c["found"], c["recall"], c["precision"]) == (0, 0.0, 1.0)
+
+
+def test_a_warning_after_the_closest_moment_is_found_late() -> None:
+    """Warned 2 s after the smallest TTC (5 s) and again at 7.5 s: found (within the 3-s
+    window), its lead the first warning's, −2 s; not warned by the closest moment."""
+    s = Scorer(None, conflicts=[conflict(1, 2, 2.0, 5.0)], window_s=3.0)  # type: ignore[arg-type]
+    for t in (0.0, 2.0, 4.0, 7.0, 7.5, 9.0):
+        s.add(frame(t, [1, 2], {11: 1, 12: 2},  # type: ignore[arg-type]
+                    [("ttc", (11, 12))] if t >= 7.0 and t < 9.0 else []))
+    c = s.conflict_scores()
+    assert (c["found"], c["found_before_min"]) == (1, 0)
+    assert c["median_lead_s"] == pytest.approx(-2.0)
+    row = s._conflict_table()["targets"][0]
+    assert row["lead_s"] == pytest.approx(-2.0)
 
 
 def test_warnings_map_with_the_frame_matches() -> None:
