@@ -734,32 +734,46 @@ class FarApproachDetector(JitterDetector):
         super().__init__(0.5)
         self.camera = camera
 
-    def detect(self, image):
-        dets = super().detect(image)
-        d = 125.0 - 3.0 * (self.k - 1) / 25.0
+    def far_box(self, k: int) -> np.ndarray:
+        """The closing car's box in frame ``k`` (25 fps)."""
+        d = 125.0 - 3.0 * k / 25.0
         u, v = self.camera.project(np.array([[0.0, d, 0.0]]))[0]
         w = 800.0 * 1.8 / d
-        far = np.array([u - w / 2, v - 0.8 * w, u + w / 2, v])
-        return Detections(np.stack([np.asarray(dets.xyxy, float)[0], far]),
+        return np.array([u - w / 2, v - 0.8 * w, u + w / 2, v])
+
+    def detect(self, image):
+        dets = super().detect(image)
+        return Detections(np.stack([np.asarray(dets.xyxy, float)[0], self.far_box(self.k - 1)]),
                           np.full(2, 0.9), np.full(2, class_id("car")))
 
 
+@pytest.mark.parametrize("test", ["box", "picture"])
 @pytest.mark.parametrize("still_max_m", [None, 2.0])
-def test_a_far_car_closing_slowly_in_the_image_is_not_held_still(still_max_m) -> None:
-    """Without ``tracking.still_max_m`` the box test holds the far car still (its foot
-    moves under 2 px a second); with it the test stands aside where 2 px span more than
-    2 m, and the car's speed comes from its fixes, while the parked car 70 m out (1.5 m
-    for 2 px) is still held."""
+def test_a_far_car_closing_slowly_in_the_image_is_not_held_still(still_max_m, test) -> None:
+    """Without ``tracking.still_max_m`` the standing-still test holds the far car still:
+    its box's foot (the box test), or its picture (the picture test), moves under the
+    tolerance in a second. With it the test stands aside where its tolerance spans more
+    than 2 m, and the car's speed comes from its fixes, while the parked car 70 m out
+    (1.5 m for 2 px, 1.2 m for 1.5 px) is still held."""
     from calibration.camera import Camera
 
     cam = Camera.from_pose(800.0, 8.0, math.radians(8), cx=320, cy=240, image_size=(640, 480))
+    tracking = ({"still_patch": None} if test == "box"
+                else {"still_px": None, "still_patch": 1.5, "patch_velocity_max_mps": None})
     cfg = validate_config({
         **fixed_camera(cam), "zenoh": {"enabled": False}, "keypoints": {"enabled": False},
-        "tracking": {"still_patch": None, "still_max_m": still_max_m}}, "test")
-    pipe = EdgePipeline(cfg, image_size=(640, 480), detector=FarApproachDetector(cam))
-    img = np.zeros((480, 640, 3), np.uint8)
+        "tracking": {**tracking, "still_max_m": still_max_m}}, "test")
+    det = FarApproachDetector(cam)
+    pipe = EdgePipeline(cfg, image_size=(640, 480), detector=det)
+    rng = np.random.default_rng(2)
+    road = np.full((480, 640, 3), 90, np.uint8)
+    road[195:225, 295:335] = rng.integers(0, 255, (30, 40, 1), np.uint8)  # the parked car
+    texture = rng.integers(0, 255, (12, 14, 1), np.uint8)
     speeds: dict[int, list[float]] = {}
     for k in range(100):
+        img = road.copy()
+        x1, y1 = (int(round(c)) for c in det.far_box(k)[:2])
+        img[y1:y1 + 12, x1:x1 + 14] = texture  # the closing car, drawn where its box is
         res = pipe.process(Frame(img, TS0 + k / 25.0, k))
         if k >= 50:
             for o in res.objects.objects:
