@@ -772,7 +772,7 @@ def test_a_far_car_closing_slowly_in_the_image_is_not_held_still(still_max_m, te
     speeds: dict[int, list[float]] = {}
     for k in range(100):
         img = road.copy()
-        x1, y1 = (int(round(c)) for c in det.far_box(k)[:2])
+        x1, y1 = np.rint(det.far_box(k)[:2]).astype(int)
         img[y1:y1 + 12, x1:x1 + 14] = texture  # the closing car, drawn where its box is
         res = pipe.process(Frame(img, TS0 + k / 25.0, k))
         if k >= 50:
