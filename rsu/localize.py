@@ -425,6 +425,36 @@ def in_front_of(
     return np.any(inside & nearer[..., None], axis=1)
 
 
+def hidden_feet(boxes: FloatArray, margin: float = 0.05) -> NDArray[np.bool_]:
+    """(N,) True where the bottom-centre of box i lies inside the box of another road user
+    k nearer the camera (k's bottom lower in the image than i's by more than ``margin`` of
+    i's box height, as in :func:`in_front_of`), or on its top edge (within ``margin`` of
+    i's height above it): i's wheels may be hidden behind k, and the bottom edge of i's
+    box may be where k's outline begins, not where i meets the road. A box of the part
+    of a vehicle above another's roof ends on that roof line. ``boxes`` (N, 4) x1, y1,
+    x2, y2 px.
+
+    What it catches: a far car driving up behind a stopped truck. Its box shrinks to the
+    part above the truck's roof, whose bottom edge hardly moves; the box fallback's ray
+    through it met the road 10-15 m behind the car for seconds, at a speed of 2-3 m/s
+    where the car did 8-10 (seed 1 of the demo, 130-145 m out).
+    """
+    bx = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+    if not 0 <= margin < 1:
+        raise InputError(f"hidden_feet: margin must be in [0, 1), got {margin}")
+    n = len(bx)
+    if n < 2:
+        return np.zeros(n, bool)
+    height = bx[:, 3] - bx[:, 1]
+    u = (bx[:, 0] + bx[:, 2]) / 2
+    v = bx[:, 3]
+    nearer = bx[None, :, 3] > v[:, None] + margin * height[:, None]  # [i, k]
+    np.fill_diagonal(nearer, False)
+    inside = ((u[:, None] >= bx[None, :, 0]) & (u[:, None] <= bx[None, :, 2])
+              & (v[:, None] >= bx[None, :, 1] - margin * height[:, None]))
+    return np.any(nearer & inside, axis=1)
+
+
 def box_agreement(keypoints_px: FloatArray, boxes: FloatArray) -> FloatArray:
     """(N,) IoU of each detection box (N, 4) with the box its keypoints (N, 12, 2) imply.
 

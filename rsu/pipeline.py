@@ -39,6 +39,7 @@ from rsu.localize import (
     box_agreement,
     box_ground_points,
     box_top_fix,
+    hidden_feet,
     implied_box,
     in_front_of,
     localize_with_class_fits,
@@ -818,6 +819,7 @@ class EdgePipeline:
         pos_std = np.full(n, np.nan)
         pos_cov: dict[int, np.ndarray] = {}  # row → (2, 2) m², for the Kalman filters
         body = np.full(n, np.nan)  # the template fit's heading (keypoint fixes), rad
+        foot_hidden = np.zeros(n, bool)  # box fixes whose bottom a nearer user hides
         if camera is not None and n:
             # The heading a track last showed while clearly moving: a car stopped at a
             # light keeps it, where its filter's velocity heading is noise.
@@ -856,6 +858,12 @@ class EdgePipeline:
                     ground[veh[below]] = self._top_fixes(
                         camera, boxes[veh[below]], [classes[i] for i in veh[below]],
                         prior[veh[below]])
+                # A box whose bottom a nearer road user hides says as little: its bottom
+                # edge is the nearer one's outline (tracking.hidden_foot)
+                if self.config.tracking.hidden_foot == "drop":
+                    hid = veh[~loc.from_keypoints & ~cut & hidden_feet(boxes)[veh]]
+                    ground[hid] = np.nan
+                    foot_hidden[hid] = True
                 for k, i in enumerate(veh):
                     info = self.tracks[int(tids[i])]
                     t = self.templates.get(classes[i]) or self.templates["car"]
@@ -901,7 +909,9 @@ class EdgePipeline:
             info = self.tracks[int(tids[i])]
             # Standing still in the image: the ground fixes' jitter (metres at 50 m) must
             # not become a speed, nor a queue of stopped cars a set of TTC conflicts.
-            still = tcfg.still_px is not None and info.standing_still(
+            # (not by a box whose bottom edge is a nearer user's outline: that edge stands
+            # still while the vehicle behind drives up to it)
+            still = tcfg.still_px is not None and not foot_hidden[i] and info.standing_still(
                 frame.ts, float(boxes[i, 0] + boxes[i, 2]) / 2, float(boxes[i, 3]),
                 tcfg.still_window_s, tcfg.still_px, tcfg.still_inlier_fraction)
             if tcfg.still_max_m is not None and tcfg.still_px is not None:

@@ -198,6 +198,11 @@ tracking:
   # this much ground at its box's foot, m: far out a pixel is metres of road, and a
   # vehicle closing slowly in the picture would be held still. null = at every range.
   still_max_m: 2.0
+  # A vehicle without a keypoint fit whose box's bottom lies inside (or on the top edge
+  # of) a nearer road user's box has its wheels hidden: the box's bottom edge is the
+  # other one's outline. drop = no fix from that box (the track coasts half a second,
+  # then goes out without a position); box = placed by that edge like any box.
+  hidden_foot: drop
   # A track slower than this (m/s) also gets the velocity its picture shows: the image
   # displacement of the texture under its box over 0.4 s, measured by phase correlation
   # (the box's own jitter drops out), carried to the ground through the plane at 0.45 of

@@ -432,3 +432,58 @@ def test_box_top_fix_places_a_vehicle_cut_by_the_bottom_border(camera) -> None:
     assert np.all(near < 0.6 * np.linalg.norm(wrong - truth, axis=1)) and np.all(near < 3.5)
     with pytest.raises(InputError, match="height"):
         box_top_fix(camera, boxes, *dims[:2], np.ones(2), heading, 720)
+
+
+def test_hidden_feet_flags_a_box_whose_bottom_a_nearer_box_covers() -> None:
+    from rsu.localize import hidden_feet
+
+    far = [200.0, 100.0, 240.0, 130.0]  # bottom-centre (220, 130)
+    near = [180.0, 120.0, 300.0, 200.0]  # covers it, bottom 70 px lower
+    aside = [250.0, 120.0, 360.0, 200.0]  # as near, but beside the far box's foot
+    assert hidden_feet(np.array([far, near])).tolist() == [True, False]
+    assert hidden_feet(np.array([far, aside])).tolist() == [False, False]
+    # about the same depth: neither hides the other
+    level = [180.0, 120.0, 300.0, 131.0]
+    assert not hidden_feet(np.array([far, level])).any()
+    # a nearer box whose top edge the foot sits on (within 5 % of the far box's height):
+    # the far box may be the part of its vehicle above the nearer one's roof
+    touching = [180.0, 131.0, 300.0, 200.0]
+    assert hidden_feet(np.array([far, touching]))[0]
+    assert not hidden_feet(np.array([far, touching]), margin=0.0)[0]
+    # one whose top lies below the foot: the far vehicle's wheels are in sight
+    below = [180.0, 133.0, 300.0, 200.0]
+    assert not hidden_feet(np.array([far, below])).any()
+    assert hidden_feet(np.zeros((0, 4))).shape == (0,)
+    assert not hidden_feet(np.array([far])).any()
+    with pytest.raises(InputError, match="margin"):
+        hidden_feet(np.array([far, near]), margin=1.0)
+
+
+def test_a_car_whose_wheels_a_nearer_truck_hides_is_flagged_and_its_box_fix_is_off(
+        camera) -> None:
+    # a car 100-115 m out driving up behind a truck that stands 60 m out in its lane: its
+    # box is the part above the truck's roof, whose bottom edge is the truck's
+    from calibration.templates import TEMPLATES
+    from rsu.localize import _box_fix, hidden_feet
+
+    car, truck = TEMPLATES["car"], TEMPLATES["truck"]
+    ys = np.array([100.0, 107.0, 115.0])
+    truth = np.column_stack([np.zeros(3), ys])
+    stopped = body_boxes(camera, truck, [(0.0, 60.0, -np.pi / 2)])[0]
+    cars = body_boxes(camera, car, truth_poses(ys), bottom=stopped[1])
+    whole = body_boxes(camera, car, truth_poses(ys))
+    # the wheels hidden, the roof in sight
+    assert np.all(cars[:, 3] < whole[:, 3] - 1) and np.all(cars[:, 1] < cars[:, 3] - 3)
+    for c in cars:
+        assert hidden_feet(np.array([c, stopped])).tolist() == [True, False]
+    heading = np.full(3, -np.pi / 2)  # coming towards the camera
+    by_bottom = _box_fix(camera, cars, np.full(3, car.length_m), np.full(3, car.width_m),
+                         heading)
+    # the ray through the truck's roof line meets the road behind the car, the farther
+    # the more of it is hidden: measured 19.7 / 12.7 / 4.7 m
+    err = np.linalg.norm(by_bottom - truth, axis=1)
+    assert np.all(err > 4.0) and err[0] > err[1] > err[2], err
+
+
+def truth_poses(ys):
+    return [(0.0, float(y), -np.pi / 2) for y in ys]

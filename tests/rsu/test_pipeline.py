@@ -1345,3 +1345,75 @@ def test_a_car_cut_by_the_bottom_border_is_placed_by_its_top_edge(body, agree_m,
     # no heading (it never moved): the depth is a quarter of length + width, 0.76 m short
     # of the far edge's L/2 for a car seen along its axis
     assert math.hypot(last[0].x_m - x, last[0].y_m - y) < 1.0
+
+
+class BehindTruckDetector:
+    """A truck stopped 60 m out in the camera's lane, and a car driving up behind it at
+    8 m/s from 110 m: from about 85 m on the truck hides the car's wheels, and the car's
+    box is the part of it above the truck's roof, whose bottom edge — the roof line —
+    does not move (CenterNet's boxes of seed 1's SUV behind a truck, 130-145 m out)."""
+
+    name = "behind-truck"
+
+    def __init__(self, camera, fps: float) -> None:
+        from calibration.templates import TEMPLATES
+
+        self.camera, self.fps, self.k = camera, fps, 0
+        self.car = TEMPLATES["car"]
+        self.truck = body_boxes(camera, TEMPLATES["truck"], [(0.0, 60.0, -math.pi / 2)],
+                                bottom=479.0)[0]
+
+    def car_y(self, k: int) -> float:
+        return 110.0 - 8.0 * k / self.fps
+
+    def car_box(self, k: int) -> np.ndarray:
+        return body_boxes(self.camera, self.car, [(0.0, self.car_y(k), -math.pi / 2)],
+                          bottom=float(self.truck[1]))[0]
+
+    def detect(self, image):
+        car = self.car_box(self.k)
+        self.k += 1
+        return Detections(np.stack([car, self.truck]), np.full(2, 0.9),
+                          np.array([class_id("car"), class_id("truck")]))
+
+
+@pytest.mark.parametrize("mode", ["box", "drop"])
+def test_a_car_whose_wheels_a_truck_hides_is_not_stopped_by_the_trucks_roof(mode) -> None:
+    """By its box's bottom edge the hidden car stops dead where the truck's roof line meets
+    the road, and goes out with a confident wrong speed and position. With
+    ``tracking.hidden_foot`` "drop" such a box gives no fix: the car coasts on at its
+    speed for half a second, then goes out without a position rather than a wrong one."""
+    from calibration.camera import Camera
+
+    cam = Camera.from_pose(800.0, 12.0, math.radians(8), cx=320, cy=240, image_size=(640, 480))
+    fps = 25.0
+    cfg = validate_config({
+        **fixed_camera(cam), "zenoh": {"enabled": False}, "keypoints": {"enabled": False},
+        "tracking": {"hidden_foot": mode, "still_patch": None,
+                     "patch_velocity_max_mps": None}}, "test")
+    det = BehindTruckDetector(cam, fps)
+    pipe = EdgePipeline(cfg, image_size=(640, 480), detector=det)
+    image = np.full((480, 640, 3), 90, np.uint8)
+    speeds, errors = [], []
+    for k in range(75):  # 3 s: 110 → 86 m
+        res = pipe.process(Frame(image, TS0 + k / fps, k))
+        car = [o for o in res.objects.objects if o.cls == "car"]
+        assert len(car) == 1
+        if det.car_box(k)[3] == det.truck[1]:  # the wheels behind the truck
+            speeds.append(car[0].speed_mps)
+            if car[0].x_m is not None:
+                errors.append(math.hypot(car[0].x_m, car[0].y_m - det.car_y(k)))
+    # the geometry: from 2 s on the car's wheels are behind the truck, its roof above it
+    assert len(speeds) == 26 and det.car_box(74)[1] < det.truck[1] - 3
+    known = np.array([v for v in speeds if v is not None])
+    if mode == "box":
+        # measured: all 26 known, falling from 7.9 to 2.9 m/s, then held still (0.00-0.04
+        # m/s: the box test sees the roof line stand); the last 8.5 m behind the car
+        assert len(known) == 26 and known[-9:].max() < 0.1, known
+        assert len(errors) == 26 and errors[-1] > 5.0, errors
+    else:
+        # measured: coasting from a few frames before the box's bottom reaches the roof
+        # line (the 5 % margin), 9 of these frames with a position (at most 0.45 m off),
+        # 8 with a speed (7.85-7.87 m/s); then neither
+        assert 5 <= len(known) <= len(errors) <= 13, (known, errors)
+        assert np.all(np.abs(known - 8.0) < 0.5) and max(errors) < 1.0, (known, errors)
