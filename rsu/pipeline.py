@@ -982,7 +982,8 @@ class EdgePipeline:
         t0 = lap("safety", t0)
 
         objects = self._objects_message(frame, tids, classes, tracked, boxes, states,
-                                        pos_std, camera is not None, version)
+                                        pos_std, camera is not None, version,
+                                        coasting_hidden=foot_hidden)
         messages: list[Message] = [objects]
         if warn_list:
             warnings_msg = WarningsMessage.model_validate({
@@ -1202,7 +1203,12 @@ class EdgePipeline:
     def _objects_message(self, frame: Frame, tids: np.ndarray, classes: list[str],
                          tracked: Detections, boxes: np.ndarray,
                          states: list[GroundState | None], pos_std: np.ndarray,
-                         calibrated: bool, version: int) -> ObjectsMessage:
+                         calibrated: bool, version: int,
+                         coasting_hidden: np.ndarray | None = None) -> ObjectsMessage:
+        """``coasting_hidden`` (N,): rows coasting because a nearer road user hides their
+        wheels (``tracking.hidden_foot``), sent with their predicted position but no speed:
+        a track that slid from a moving vehicle onto a stopped one behind another would
+        coast on the first one's velocity."""
         objs = []
         conf = np.asarray(tracked.confidence) if len(tracked) else np.zeros(0)
         # GPS positions and compass bearings of all localised objects in one call each
@@ -1233,6 +1239,8 @@ class EdgePipeline:
                 known = not s.speed_std_mps > max_std
                 if known and not send_disputed:
                     known = not getattr(self.tracks[int(tids[i])].motion, "disputed", False)
+                if coasting_hidden is not None and coasting_hidden[i]:
+                    known = False
                 if known:
                     rec["speed_mps"] = float(min(s.speed_mps, 200.0))
                     if np.isfinite(s.accel_mps2):

@@ -1381,8 +1381,9 @@ class BehindTruckDetector:
 def test_a_car_whose_wheels_a_truck_hides_is_not_stopped_by_the_trucks_roof(mode) -> None:
     """By its box's bottom edge the hidden car stops dead where the truck's roof line meets
     the road, and goes out with a confident wrong speed and position. With
-    ``tracking.hidden_foot`` "drop" such a box gives no fix: the car coasts on at its
-    speed for half a second, then goes out without a position rather than a wrong one."""
+    ``tracking.hidden_foot`` "drop" such a box gives no fix: the car coasts on its filter
+    for half a second (its position sent, its speed not), then goes out without a
+    position rather than with a wrong one."""
     from calibration.camera import Camera
 
     cam = Camera.from_pose(800.0, 12.0, math.radians(8), cx=320, cy=240, image_size=(640, 480))
@@ -1413,7 +1414,7 @@ def test_a_car_whose_wheels_a_truck_hides_is_not_stopped_by_the_trucks_roof(mode
         assert len(errors) == 26 and errors[-1] > 5.0, errors
     else:
         # measured: coasting from a few frames before the box's bottom reaches the roof
-        # line (the 5 % margin), 9 of these frames with a position (at most 0.45 m off),
-        # 8 with a speed (7.85-7.87 m/s); then neither
-        assert 5 <= len(known) <= len(errors) <= 13, (known, errors)
-        assert np.all(np.abs(known - 8.0) < 0.5) and max(errors) < 1.0, (known, errors)
+        # line (the 5 % margin), 9 of these frames with a position (at most 0.44 m off),
+        # none with a speed (a coasting hidden track's speed is not sent); then neither
+        assert len(known) == 0, known
+        assert 5 <= len(errors) <= 13 and max(errors) < 1.0, errors
