@@ -201,7 +201,8 @@ tracking:
   # A vehicle without a keypoint fit whose box's bottom lies inside (or on the top edge
   # of) a nearer road user's box has its wheels hidden: the box's bottom edge is the
   # other one's outline. drop = no fix from that box (the track coasts half a second,
-  # then goes out without a position); box = placed by that edge like any box.
+  # its speed not sent, then goes out without a position); box = placed by that edge
+  # like any box.
   hidden_foot: drop
   # A track slower than this (m/s) also gets the velocity its picture shows: the image
   # displacement of the texture under its box over 0.4 s, measured by phase correlation
