@@ -323,14 +323,14 @@ class TrackingConfig(BaseModel):
         "lies inside (or on the top edge of) a nearer road user's box: its wheels hidden, "
         "the box's bottom edge is the nearer one's outline. 'drop': no fix from that box "
         "(the track coasts for half a second, its speed not sent, then goes out without a "
-        "position); 'box': "
-        "placed by that edge like any box (a car driving up behind a stopped truck 130 m "
-        "out stopped dead at the truck's roof line). Fixed true camera, CenterNet, 60 s of "
-        "the demo, seeds 0-4, 'box' → 'drop': speed MAE 0.87 / 1.08 / 0.84 / 0.83 / 0.90 "
-        "→ 0.92 / 0.97 / 0.85 / 0.78 / 0.89 km/h; position RMSE within 60 m 0.834 / "
-        "0.671 / 0.942 / 1.067 / 1.037 → 0.779 / 0.654 / 0.977 / 0.952 / 1.029 m, on "
-        "1-5 % fewer samples (those left out were 1.4-2.4 m off); conflicts found 103 → "
-        "101 of 156, warned pairs 266 → 249, precision 0.56 either way.",
+        "position); 'box': placed by that edge like any box (a car driving up behind a "
+        "stopped truck 130 m out stopped dead at the truck's roof line). Fixed true "
+        "camera, CenterNet, 60 s of the demo, seeds 0-4, 'box' → 'drop': speed MAE 0.87 / "
+        "1.08 / 0.84 / 0.83 / 0.90 → 0.92 / 0.88 / 0.86 / 0.78 / 0.87 km/h; position RMSE "
+        "within 60 m 0.834 / 0.671 / 0.942 / 1.067 / 1.037 → 0.779 / 0.654 / 0.977 / "
+        "0.952 / 1.029 m, on 1-5 % fewer samples (those left out were 1.4-2.4 m off); "
+        "conflicts found 103 → 99 of 156, warned pairs 266 → 244, precision 0.56 either "
+        "way.",
     )
     still_inlier_fraction: float = Field(
         0.8, gt=0, le=1,

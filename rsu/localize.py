@@ -91,6 +91,10 @@ BOX_DEPTH_FACTOR = math.pi / 8
 #: wide in the picture as the box (the cut may hide the widest, nearest part).
 TOP_FIX_REACH = 0.9
 TOP_FIX_WIDTH = (0.6, 1.25)
+#: :func:`hidden_feet` as the pipeline calls it counts a box's foot as on a nearer box's
+#: top edge up to this share of the picture's height above it (CenterNet's box of a car's
+#: part above a truck's roof, 130 m out, ended 1-5 px above the truck's box at 720 rows).
+HIDDEN_FOOT_ABOVE_FRACTION = 0.007
 
 
 @dataclass(frozen=True)
@@ -425,14 +429,17 @@ def in_front_of(
     return np.any(inside & nearer[..., None], axis=1)
 
 
-def hidden_feet(boxes: FloatArray, margin: float = 0.05) -> NDArray[np.bool_]:
+def hidden_feet(boxes: FloatArray, margin: float = 0.05,
+                above_px: float = 0.0) -> NDArray[np.bool_]:
     """(N,) True where the bottom-centre of box i lies inside the box of another road user
     k nearer the camera (k's bottom lower in the image than i's by more than ``margin`` of
     i's box height, as in :func:`in_front_of`), or on its top edge (within ``margin`` of
-    i's height above it): i's wheels may be hidden behind k, and the bottom edge of i's
-    box may be where k's outline begins, not where i meets the road. A box of the part
-    of a vehicle above another's roof ends on that roof line. ``boxes`` (N, 4) x1, y1,
-    x2, y2 px.
+    i's height, or ``above_px``, above it): i's wheels may be hidden behind k, and the
+    bottom edge of i's box may be where k's outline begins, not where i meets the road. A
+    box of the part of a vehicle above another's roof ends on that roof line, give or
+    take the few pixels a detector's box edges are off (the pipeline passes 0.7 % of the
+    picture's height, :data:`HIDDEN_FOOT_ABOVE_FRACTION`). ``boxes`` (N, 4) x1, y1, x2,
+    y2 px.
 
     What it catches: a far car driving up behind a stopped truck. Its box shrinks to the
     part above the truck's roof, whose bottom edge hardly moves; the box fallback's ray
@@ -442,6 +449,8 @@ def hidden_feet(boxes: FloatArray, margin: float = 0.05) -> NDArray[np.bool_]:
     bx = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
     if not 0 <= margin < 1:
         raise InputError(f"hidden_feet: margin must be in [0, 1), got {margin}")
+    if not (np.isfinite(above_px) and above_px >= 0):
+        raise InputError(f"hidden_feet: above_px must be finite and >= 0, got {above_px}")
     n = len(bx)
     if n < 2:
         return np.zeros(n, bool)
@@ -450,8 +459,9 @@ def hidden_feet(boxes: FloatArray, margin: float = 0.05) -> NDArray[np.bool_]:
     v = bx[:, 3]
     nearer = bx[None, :, 3] > v[:, None] + margin * height[:, None]  # [i, k]
     np.fill_diagonal(nearer, False)
+    gap = np.maximum(margin * height, above_px)[:, None]
     inside = ((u[:, None] >= bx[None, :, 0]) & (u[:, None] <= bx[None, :, 2])
-              & (v[:, None] >= bx[None, :, 1] - margin * height[:, None]))
+              & (v[:, None] >= bx[None, :, 1] - gap))
     return np.any(nearer & inside, axis=1)
 
 

@@ -35,6 +35,7 @@ from calibration.templates import TEMPLATES, VEHICLE_CLASSES, load_templates
 from rsu.config import RsuConfig
 from rsu.detections import Detections, box_iou
 from rsu.localize import (
+    HIDDEN_FOOT_ABOVE_FRACTION,
     MIN_SCORE,
     box_agreement,
     box_ground_points,
@@ -861,7 +862,9 @@ class EdgePipeline:
                 # A box whose bottom a nearer road user hides says as little: its bottom
                 # edge is the nearer one's outline (tracking.hidden_foot)
                 if self.config.tracking.hidden_foot == "drop":
-                    hid = veh[~loc.from_keypoints & ~cut & hidden_feet(boxes)[veh]]
+                    on_top = hidden_feet(
+                        boxes, above_px=HIDDEN_FOOT_ABOVE_FRACTION * self.image_size[1])
+                    hid = veh[~loc.from_keypoints & ~cut & on_top[veh]]
                     ground[hid] = np.nan
                     foot_hidden[hid] = True
                 for k, i in enumerate(veh):

@@ -450,13 +450,18 @@ def test_hidden_feet_flags_a_box_whose_bottom_a_nearer_box_covers() -> None:
     touching = [180.0, 131.0, 300.0, 200.0]
     assert hidden_feet(np.array([far, touching]))[0]
     assert not hidden_feet(np.array([far, touching]), margin=0.0)[0]
-    # one whose top lies below the foot: the far vehicle's wheels are in sight
+    # one whose top lies below the foot: the far vehicle's wheels are in sight...
     below = [180.0, 133.0, 300.0, 200.0]
     assert not hidden_feet(np.array([far, below])).any()
+    # ... unless the gap is within above_px (a detector's box edges are a few pixels off)
+    assert hidden_feet(np.array([far, below]), above_px=3.0).tolist() == [True, False]
+    assert not hidden_feet(np.array([far, below]), above_px=2.5).any()
     assert hidden_feet(np.zeros((0, 4))).shape == (0,)
     assert not hidden_feet(np.array([far])).any()
     with pytest.raises(InputError, match="margin"):
         hidden_feet(np.array([far, near]), margin=1.0)
+    with pytest.raises(InputError, match="above_px"):
+        hidden_feet(np.array([far, near]), above_px=-1.0)
 
 
 def test_a_car_whose_wheels_a_nearer_truck_hides_is_flagged_and_its_box_fix_is_off(

@@ -1413,8 +1413,9 @@ def test_a_car_whose_wheels_a_truck_hides_is_not_stopped_by_the_trucks_roof(mode
         assert len(known) == 26 and known[-9:].max() < 0.1, known
         assert len(errors) == 26 and errors[-1] > 5.0, errors
     else:
-        # measured: coasting from a few frames before the box's bottom reaches the roof
-        # line (the 5 % margin), 9 of these frames with a position (at most 0.44 m off),
-        # none with a speed (a coasting hidden track's speed is not sent); then neither
+        # measured: coasting from 0.4 s before the box's bottom reaches the roof line
+        # (within 0.7 % of the picture's height above it, 3.4 px), so 2 of these frames
+        # with a position (0.37 m off), none with a speed (a coasting hidden track's
+        # speed is not sent); then neither
         assert len(known) == 0, known
-        assert 5 <= len(errors) <= 13 and max(errors) < 1.0, errors
+        assert 1 <= len(errors) <= 13 and max(errors) < 1.0, errors
