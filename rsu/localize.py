@@ -394,6 +394,15 @@ def implied_box(keypoints_px: FloatArray) -> FloatArray:
     return box
 
 
+def _nearer(boxes: FloatArray, margin: float) -> NDArray[np.bool_]:
+    """(N, N) [i, k] True where box k's bottom is lower in the image than box i's by more
+    than ``margin`` of i's height: on a ground plane seen from above, k is nearer."""
+    height = boxes[:, 3] - boxes[:, 1]
+    nearer = boxes[None, :, 3] > boxes[:, None, 3] + margin * height[:, None]
+    np.fill_diagonal(nearer, False)
+    return nearer
+
+
 def in_front_of(
     keypoints_px: FloatArray, boxes: FloatArray, margin: float = 0.05
 ) -> NDArray[np.bool_]:
@@ -419,9 +428,7 @@ def in_front_of(
     n = len(bx)
     if n < 2:
         return np.zeros((n, 12), bool)
-    height = bx[:, 3] - bx[:, 1]
-    nearer = bx[None, :, 3] > bx[:, None, 3] + margin * height[:, None]  # [i, k]
-    np.fill_diagonal(nearer, False)
+    nearer = _nearer(bx, margin)
     x, y = kp[..., 0][:, None, :], kp[..., 1][:, None, :]  # (N, 1, 12)
     with np.errstate(invalid="ignore"):
         inside = ((x >= bx[None, :, 0, None]) & (x <= bx[None, :, 2, None])
@@ -457,8 +464,7 @@ def hidden_feet(boxes: FloatArray, margin: float = 0.05,
     height = bx[:, 3] - bx[:, 1]
     u = (bx[:, 0] + bx[:, 2]) / 2
     v = bx[:, 3]
-    nearer = bx[None, :, 3] > v[:, None] + margin * height[:, None]  # [i, k]
-    np.fill_diagonal(nearer, False)
+    nearer = _nearer(bx, margin)
     gap = np.maximum(margin * height, above_px)[:, None]
     inside = ((u[:, None] >= bx[None, :, 0]) & (u[:, None] <= bx[None, :, 2])
               & (v[:, None] >= bx[None, :, 1] - gap))

@@ -103,6 +103,15 @@ def fixed_camera(sim_camera) -> dict:
         "roll_deg": math.degrees(pose.roll), "cx": sim_camera.cx, "cy": sim_camera.cy}}}
 
 
+def keypointless_pipeline(cam, detector, tracking: dict) -> EdgePipeline:
+    """A 640x480 pipeline on the fixed camera ``cam`` with ``detector``, no keypoint
+    network (box fixes only), no Zenoh, and the given ``tracking`` settings."""
+    cfg = validate_config({
+        **fixed_camera(cam), "zenoh": {"enabled": False}, "keypoints": {"enabled": False},
+        "tracking": tracking}, "test")
+    return EdgePipeline(cfg, image_size=(640, 480), detector=detector)
+
+
 @pytest.fixture(scope="module")
 def highway_fixed():
     from rsu.sim.scenario import load_scenario
@@ -563,10 +572,7 @@ def _boxes_only_run(tracking: dict, detector, frames: int):
     from calibration.camera import Camera
 
     cam = Camera.from_pose(800.0, 8.0, math.radians(8), cx=320, cy=240, image_size=(640, 480))
-    cfg = validate_config({
-        **fixed_camera(cam), "zenoh": {"enabled": False}, "keypoints": {"enabled": False},
-        "tracking": tracking}, "test")
-    pipe = EdgePipeline(cfg, image_size=(640, 480), detector=detector)
+    pipe = keypointless_pipeline(cam, detector, tracking)
     img = np.zeros((480, 640, 3), np.uint8)
     try:
         objs = [pipe.process(Frame(img, TS0 + k / 25.0, k)).objects.objects
@@ -703,12 +709,9 @@ def test_a_box_that_stands_still_makes_no_speed(still_px) -> None:
     from calibration.camera import Camera
 
     cam = Camera.from_pose(800.0, 8.0, math.radians(8), cx=320, cy=240, image_size=(640, 480))
-    cfg = validate_config({
-        **fixed_camera(cam), "zenoh": {"enabled": False}, "keypoints": {"enabled": False},
-        # 4 px at 70 m span 3 m of road, beyond the default still_max_m: at every range
-        "tracking": {"still_px": still_px, "still_patch": None, "still_max_m": None}},
-        "test")
-    pipe = EdgePipeline(cfg, image_size=(640, 480), detector=JitterDetector(1.5))
+    # 4 px at 70 m span 3 m of road, beyond the default still_max_m: at every range
+    pipe = keypointless_pipeline(cam, JitterDetector(1.5), {
+        "still_px": still_px, "still_patch": None, "still_max_m": None})
     img = np.zeros((480, 640, 3), np.uint8)
     speeds: dict[int, list[float]] = {}
     for k in range(100):
@@ -760,11 +763,8 @@ def test_a_far_car_closing_slowly_in_the_image_is_not_held_still(still_max_m, te
     cam = Camera.from_pose(800.0, 8.0, math.radians(8), cx=320, cy=240, image_size=(640, 480))
     tracking = ({"still_patch": None} if test == "box"
                 else {"still_px": None, "still_patch": 1.5, "patch_velocity_max_mps": None})
-    cfg = validate_config({
-        **fixed_camera(cam), "zenoh": {"enabled": False}, "keypoints": {"enabled": False},
-        "tracking": {**tracking, "still_max_m": still_max_m}}, "test")
     det = FarApproachDetector(cam)
-    pipe = EdgePipeline(cfg, image_size=(640, 480), detector=det)
+    pipe = keypointless_pipeline(cam, det, {**tracking, "still_max_m": still_max_m})
     rng = np.random.default_rng(2)
     road = np.full((480, 640, 3), 90, np.uint8)
     road[195:225, 295:335] = rng.integers(0, 255, (30, 40, 1), np.uint8)  # the parked car
@@ -803,10 +803,7 @@ def test_a_parked_car_whose_box_jumps_stands_still_by_its_pixels(still_patch) ->
     from calibration.camera import Camera
 
     cam = Camera.from_pose(800.0, 8.0, math.radians(8), cx=320, cy=240, image_size=(640, 480))
-    cfg = validate_config({
-        **fixed_camera(cam), "zenoh": {"enabled": False}, "keypoints": {"enabled": False},
-        "tracking": {"still_patch": still_patch}}, "test")
-    pipe = EdgePipeline(cfg, image_size=(640, 480), detector=JumpDetector(0.0))
+    pipe = keypointless_pipeline(cam, JumpDetector(0.0), {"still_patch": still_patch})
     rng = np.random.default_rng(1)
     road = np.full((480, 640, 3), 90, np.uint8)
     road[195:230, 295:335] = rng.integers(0, 255, (35, 40, 1), np.uint8)  # the parked car
@@ -874,11 +871,8 @@ def test_a_creeping_car_gets_the_speed_its_picture_shows(max_mps) -> None:
     from calibration.camera import Camera
 
     cam = Camera.from_pose(800.0, 8.0, math.radians(12), cx=320, cy=240, image_size=(640, 480))
-    cfg = validate_config({
-        **fixed_camera(cam), "zenoh": {"enabled": False}, "keypoints": {"enabled": False},
-        "tracking": {"patch_velocity_max_mps": max_mps}}, "test")
     det = CreepDetector(cam)
-    pipe = EdgePipeline(cfg, image_size=(640, 480), detector=det)
+    pipe = keypointless_pipeline(cam, det, {"patch_velocity_max_mps": max_mps})
     speeds = []
     for k in range(100):
         res = pipe.process(Frame(det.image(k / 25.0), TS0 + k / 25.0, k))
@@ -909,11 +903,8 @@ def test_the_picture_velocity_waits_for_a_second_of_track_and_skips_big_boxes(wi
     cam = Camera.from_pose(800.0, 8.0, math.radians(12), cx=320, cy=240, image_size=(640, 480))
     speeds = {}
     for max_mps in (None, 6.0):
-        cfg = validate_config({
-            **fixed_camera(cam), "zenoh": {"enabled": False}, "keypoints": {"enabled": False},
-            "tracking": {"patch_velocity_max_mps": max_mps}}, "test")
         det = (WideCreepDetector if wide else CreepDetector)(cam)
-        pipe = EdgePipeline(cfg, image_size=(640, 480), detector=det)
+        pipe = keypointless_pipeline(cam, det, {"patch_velocity_max_mps": max_mps})
         out = []
         for k in range(50):
             res = pipe.process(Frame(det.image(k / 25.0), TS0 + k / 25.0, k))
@@ -1388,12 +1379,9 @@ def test_a_car_whose_wheels_a_truck_hides_is_not_stopped_by_the_trucks_roof(mode
 
     cam = Camera.from_pose(800.0, 12.0, math.radians(8), cx=320, cy=240, image_size=(640, 480))
     fps = 25.0
-    cfg = validate_config({
-        **fixed_camera(cam), "zenoh": {"enabled": False}, "keypoints": {"enabled": False},
-        "tracking": {"hidden_foot": mode, "still_patch": None,
-                     "patch_velocity_max_mps": None}}, "test")
     det = BehindTruckDetector(cam, fps)
-    pipe = EdgePipeline(cfg, image_size=(640, 480), detector=det)
+    pipe = keypointless_pipeline(cam, det, {"hidden_foot": mode, "still_patch": None,
+                                            "patch_velocity_max_mps": None})
     image = np.full((480, 640, 3), 90, np.uint8)
     speeds, errors = [], []
     for k in range(75):  # 3 s: 110 → 86 m
