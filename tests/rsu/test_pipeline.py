@@ -1407,3 +1407,36 @@ def test_a_car_whose_wheels_a_truck_hides_is_not_stopped_by_the_trucks_roof(mode
         # speed is not sent); then neither
         assert len(known) == 0, known
         assert 1 <= len(errors) <= 13 and max(errors) < 1.0, errors
+
+
+class TruckLeavesDetector(BehindTruckDetector):
+    """:class:`BehindTruckDetector`'s car and truck, but the truck is gone from frame 75 on
+    (3 s): the car, still driving at 8 m/s, is in full view again."""
+
+    def detect(self, image):
+        if self.k < 75:
+            return super().detect(image)
+        whole = body_boxes(self.camera, self.car, [(0.0, self.car_y(self.k), -math.pi / 2)],
+                           bottom=479.0)[0]
+        self.k += 1
+        return Detections(whole[None], np.full(1, 0.9), np.array([class_id("car")]))
+
+
+def test_a_car_seen_again_past_a_truck_is_not_held_still_by_the_roof_line() -> None:
+    """While the truck hid its wheels, the car's box bottom stood on the roof line; had
+    the standing-still test been fed those feet, the car seen again would be held still
+    at zero speed by a window of them. It is not fed them (``tracking.hidden_foot``)."""
+    from calibration.camera import Camera
+
+    cam = Camera.from_pose(800.0, 12.0, math.radians(8), cx=320, cy=240, image_size=(640, 480))
+    det = TruckLeavesDetector(cam, 25.0)
+    pipe = keypointless_pipeline(cam, det, {"still_patch": None, "patch_velocity_max_mps": None})
+    image = np.full((480, 640, 3), 90, np.uint8)
+    after = []
+    for k in range(100):
+        res = pipe.process(Frame(image, TS0 + k / 25.0, k))
+        if k >= 75:
+            after += [o.speed_mps for o in res.objects.objects if o.speed_mps is not None]
+    # measured: 25 speeds sent in the last second, 8.06-8.17 m/s; with the roof-line feet
+    # in the test's window, one: 0.02 m/s
+    assert after and min(after) > 6.0, after
